@@ -1,0 +1,61 @@
+"""The ``lever-flow`` command line."""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    help="lever-flow: the lever study (DDPG + HER, PyBullet -> MuJoCo -> real arm, SHAP) as a tracked "
+    "experiment.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+class Start(str, Enum):
+    home = "home"
+    grasp = "grasp"
+
+
+@app.callback()
+def main() -> None:
+    """Run `lever-flow COMMAND --help` for a command's options."""
+
+
+@app.command()
+def oracle(
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to run.")] = 10,
+    seed: Annotated[int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")] = 0,
+    start: Annotated[Start, typer.Option(help="Start each episode from home or grasping the lever.")] = Start.home,
+    gui: Annotated[bool, typer.Option(help="Show PyBullet's window.")] = False,
+) -> None:
+    """Roll out the scripted oracle in PyBullet and print each episode's final lever-angle error."""
+    from envs.oracle import OracleController, rollout
+    from envs.pybullet_sim import LeverPyBulletEnv
+
+    env = LeverPyBulletEnv(render_mode="human" if gui else None)
+    controller = OracleController(env.config)
+    threshold = env.config.success_threshold
+    typer.echo(f"{'episode':>7} {'seed':>5} {'start':>7} {'goal':>7} {'error':>7}  result")
+    successes = 0
+    try:
+        for i in range(episodes):
+            error, success = rollout(env, controller, seed=seed + i, options={"start": start.value})
+            successes += success
+            episode = env.episode
+            typer.echo(
+                f"{i:>7} {seed + i:>5} {episode.lever_angle:>+7.3f} {episode.goal:>+7.3f} {error:>7.4f}  "
+                f"{'success' if success else 'miss'}"
+            )
+    finally:
+        env.close()
+    typer.echo(f"success rate {successes / episodes:.2f} over {episodes} episodes "
+               f"(threshold {threshold} rad)")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,14 @@
+"""Robot and lever descriptions, the lever task, and its simulated environments.
+
+Importing ``envs`` registers ``lever_flow/LeverPyBullet-v0`` with Gymnasium.
+"""
+
+import gymnasium
+
+from envs.task import TaskConfig
+
+gymnasium.register(
+    id="lever_flow/LeverPyBullet-v0",
+    entry_point="envs.pybullet_sim:LeverPyBulletEnv",
+    max_episode_steps=TaskConfig.horizon,
+)

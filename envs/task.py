@@ -1,0 +1,205 @@
+"""The paper's lever task, independent of any simulator: what an episode is, what the agent sees and does.
+
+Goal sampling, reward, observation assembly and action mapping live here once; the PyBullet and MuJoCo
+back-ends and the real arm only move joints and report what they measure (``envs.sim.LeverSim``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from envs import kinematics
+from envs.params import (
+    ARM,
+    ARM_JOINT_NAMES,
+    FINGER_THICKNESS,
+    GRIPPER_CLOSED,
+    GRIPPER_JOINT_NAMES,
+    GRIPPER_OPEN,
+    HANDLE_RADIUS,
+    HOME,
+    LEVER_LENGTH,
+    LEVER_PIVOT_HEIGHT,
+)
+
+OBSERVATION_SIZE = 19
+STATE_SIZE = OBSERVATION_SIZE + 1
+ACTION_SIZE = 4
+# Feature names of the 20-dim state in SPEC §1 order (used by explanation and logging).
+STATE_NAMES = (
+    *(f"{j}_pos" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
+    *(f"{j}_vel" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
+    "lever_x", "lever_y", "lever_z",
+    "ee_minus_lever_x", "ee_minus_lever_y", "ee_minus_lever_z",
+    "lever_angle", "goal_angle",
+)
+ACTION_NAMES = ("delta_joint2", "delta_joint3", "delta_joint4", "gripper")
+START_KINDS = ("home", "grasp")
+RESET_OPTIONS = ("start", "lever_angle", "goal", "lever_position")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Everything that defines the task; defaults are the paper's numbers and ours from SPEC §1."""
+
+    horizon: int = 100  # steps per episode (ours); success does not end an episode
+    control_period: float = 0.05  # s per step (ours)
+    action_scale: float = 0.1  # a_s: rad of joint change per unit action
+    success_threshold: float = 0.025  # rad: reward 0 inside, -1 outside
+    angle_range: float = 1.0  # start and goal angles uniform in [-angle_range, angle_range]
+    min_start_goal_gap: float = 0.4  # rad: |start - goal| must exceed this
+    lever_distance: tuple[float, float] = (0.18, 0.26)  # m from the robot base (ours)
+    lever_bearing: tuple[float, float] = (-0.5, 0.5)  # rad about the robot base (ours)
+
+
+@dataclass(frozen=True)
+class Episode:
+    """The initial conditions of one episode."""
+
+    lever_position: np.ndarray  # lever base (x, y, z) in the robot base frame, m
+    lever_angle: float  # rad, 0 = upright, positive = tilted away from the robot
+    goal: float  # rad
+    start: str  # "home" or "grasp"
+
+    @property
+    def heading(self) -> float:
+        """Joint 1 faces the lever: theta1 = atan2(y_lever, x_lever)."""
+        return math.atan2(float(self.lever_position[1]), float(self.lever_position[0]))
+
+
+def compute_reward(achieved_goal, desired_goal, threshold: float = TaskConfig.success_threshold):
+    """Sparse reward, vectorised over leading dimensions: 0 within ``threshold`` rad, else -1."""
+    error = np.abs(np.asarray(achieved_goal) - np.asarray(desired_goal))
+    return -(error[..., 0] >= threshold).astype(np.float32)
+
+
+def handle_position(lever_position: np.ndarray, heading: float, angle: float) -> np.ndarray:
+    """World position of the handle's centre for a lever whose plane faces ``heading``."""
+    along = LEVER_LENGTH * math.sin(angle)
+    return np.asarray(lever_position, dtype=float) + np.array(
+        [along * math.cos(heading), along * math.sin(heading), LEVER_PIVOT_HEIGHT + LEVER_LENGTH * math.cos(angle)]
+    )
+
+
+# The handle is a ball, so any pitch holds it; what rules a pitch out is reach, joint limits and the stick
+# running into the palm. Pitches are tried nearest the preferred one first (default: from above).
+_PITCHES = np.linspace(-0.4, 2.0, 49)
+_STICK_CLEARANCE = 0.7  # rad between the gripper axis and the stick's outward direction
+
+
+def grasp_joints(
+    lever_position: np.ndarray,
+    heading: float,
+    angle: float,
+    preferred_pitch: float = math.pi / 2,
+    standoff: float = 0.0,
+    margin: float = 0.05,
+) -> tuple[np.ndarray, float] | None:
+    """Joints 2–4 and pitch putting the end effector on the handle at lever ``angle``, or ``standoff``
+    metres back from it along the gripper axis; None if no pitch can."""
+    rho, z = kinematics.to_arm_plane(handle_position(lever_position, heading, angle), heading)
+    stick_out = math.pi / 2 - angle  # direction pivot -> handle as an angle in the arm plane
+    for pitch in sorted(_PITCHES, key=lambda p: abs(p - preferred_pitch)):
+        gap = abs((-pitch - stick_out + math.pi) % (2 * math.pi) - math.pi)
+        if gap < _STICK_CLEARANCE:
+            continue
+        back = standoff * np.array([math.cos(pitch), -math.sin(pitch)])
+        q = kinematics.planar_ik(rho - back[0], z - back[1], pitch, margin)
+        if q is not None:
+            return q, float(pitch)
+    return None
+
+
+GRIPPER_ON_HANDLE = HANDLE_RADIUS + FINGER_THICKNESS / 2 - ARM.joint(GRIPPER_JOINT_NAMES[0]).xyz[1]
+
+
+def initial_joints(episode: Episode) -> tuple[np.ndarray, float]:
+    """Arm joints 1–4 and finger position at the start of ``episode``."""
+    if episode.start == "home":
+        return np.array([episode.heading, *HOME[1:]]), GRIPPER_OPEN
+    grasp = grasp_joints(episode.lever_position, episode.heading, episode.lever_angle)
+    assert grasp is not None, "validated episodes can always be grasped"
+    return np.array([episode.heading, *grasp[0]]), GRIPPER_ON_HANDLE
+
+
+def validate_lever_position(position) -> np.ndarray:
+    """The lever base as a float array, or ValueError if the arm cannot grasp it across the goal range."""
+    position = np.asarray(position, dtype=float)
+    if position.shape not in ((2,), (3,)) or not np.all(np.isfinite(position)):
+        raise ValueError(f"lever_position must be (x, y) or (x, y, z) in metres, got {position.tolist()}")
+    if position.shape == (2,):
+        position = np.append(position, 0.0)
+    if abs(position[2]) > 1e-9:
+        raise ValueError(f"lever_position z must be 0 (the lever stands on the table), got {position[2]}")
+    heading = math.atan2(position[1], position[0])
+    for angle in (-TaskConfig.angle_range, 0.0, TaskConfig.angle_range):
+        if grasp_joints(position, heading, angle) is None:
+            distance = math.hypot(position[0], position[1])
+            raise ValueError(
+                f"lever_position {position[:2].round(3).tolist()} (distance {distance:.3f} m) is out of reach: "
+                f"the handle at {angle:+.1f} rad cannot be grasped"
+            )
+    return position
+
+
+def sample_episode(rng: np.random.Generator, config: TaskConfig, options: dict | None = None) -> Episode:
+    """Draw an episode's initial conditions; ``options`` fixes any of them (see ``RESET_OPTIONS``)."""
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(RESET_OPTIONS))
+    if unknown:
+        raise ValueError(f"unknown reset option {unknown[0]!r}; expected one of {', '.join(RESET_OPTIONS)}")
+    start = options.get("start", "home")
+    if start not in START_KINDS:
+        raise ValueError(f"reset option start={start!r} is not one of {', '.join(START_KINDS)}")
+
+    if "lever_position" in options:
+        position = validate_lever_position(options["lever_position"])
+    else:
+        distance = rng.uniform(*config.lever_distance)
+        bearing = rng.uniform(*config.lever_bearing)
+        position = np.array([distance * math.cos(bearing), distance * math.sin(bearing), 0.0])
+
+    limit = config.angle_range
+    for name in ("lever_angle", "goal"):
+        if name in options and not -limit <= float(options[name]) <= limit:
+            raise ValueError(f"reset option {name}={options[name]} is outside [-{limit}, {limit}] rad")
+    lever_angle = options.get("lever_angle")
+    goal = options.get("goal")
+    # rejection sampling keeps start and goal uniform under the gap constraint
+    while True:
+        start_angle = float(lever_angle) if lever_angle is not None else rng.uniform(-limit, limit)
+        goal_angle = float(goal) if goal is not None else rng.uniform(-limit, limit)
+        if abs(start_angle - goal_angle) > config.min_start_goal_gap:
+            break
+        if lever_angle is not None and goal is not None:
+            raise ValueError(
+                f"reset options lever_angle={lever_angle} and goal={goal} are not more than "
+                f"{config.min_start_goal_gap} rad apart"
+            )
+    return Episode(position, start_angle, goal_angle, start)
+
+
+def observation(
+    joint_positions: np.ndarray,
+    joint_velocities: np.ndarray,
+    lever_position: np.ndarray,
+    end_effector: np.ndarray,
+    lever_angle: float,
+) -> np.ndarray:
+    """The 19-dim observation in SPEC §1 order (the goal is appended separately)."""
+    return np.concatenate(
+        [joint_positions, joint_velocities, lever_position, end_effector - lever_position, [lever_angle]]
+    ).astype(np.float32)
+
+
+def joint_targets(
+    arm_positions: np.ndarray, action: np.ndarray, config: TaskConfig
+) -> tuple[np.ndarray, float]:
+    """Targets for joints 2–4 (current + a_s·a, within limits) and the fingers (a4 >= 0 opens)."""
+    action = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+    targets = np.clip(arm_positions[1:4] + config.action_scale * action[:3], kinematics.ARM_LOWER,
+                      kinematics.ARM_UPPER)
+    return targets, GRIPPER_OPEN if action[3] >= 0 else GRIPPER_CLOSED
