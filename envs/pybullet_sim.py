@@ -60,6 +60,8 @@ class PyBulletSim:
             self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
         c = self.client
         c.setTimeStep(TIMESTEP)
+        # order contact pairs independently of history: the same reset then gives the same trajectory
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         c.setGravity(0, 0, -9.81)
         c.createMultiBody(0, c.createCollisionShape(pybullet.GEOM_PLANE))
         self.arm = c.loadURDF(str(ARM_URDF), useFixedBase=True)
@@ -85,7 +87,7 @@ class PyBulletSim:
 
     def reset(self, lever_position, heading, lever_angle, arm_joints, gripper) -> None:
         c = self.client
-        c.restoreState(self._initial)  # also clears contact caches: same reset -> same trajectory
+        c.restoreState(self._initial)
         # PyBullet places a base by its centre of mass, not its URDF frame: shift by the COM offset
         orientation = c.getQuaternionFromEuler((0.0, 0.0, heading))
         com, _ = c.multiplyTransforms([float(v) for v in lever_position], orientation, self._lever_com,
@@ -95,14 +97,15 @@ class PyBulletSim:
         positions = [*map(float, arm_joints), float(gripper), float(gripper)]
         for joint_id, position in zip(self.joint_ids, positions):
             c.resetJointState(self.arm, joint_id, position, 0.0)
-        self._command(positions)
+        self.command(positions)
 
     def step(self, arm_targets, gripper_target) -> None:
-        self._command([*map(float, arm_targets), float(gripper_target), float(gripper_target)])
+        self.command([*map(float, arm_targets), float(gripper_target), float(gripper_target)])
         for _ in range(self.substeps):
             self.client.stepSimulation()
 
-    def _command(self, targets: list[float]) -> None:
+    def command(self, targets: list[float]) -> None:
+        """Set the servo targets (joint1..4, both fingers) without stepping."""
         for joint_id, target, force, speed in zip(self.joint_ids, targets, _FORCES, _SPEEDS):
             self.client.setJointMotorControl2(self.arm, joint_id, pybullet.POSITION_CONTROL,
                                               targetPosition=target, force=force, maxVelocity=speed)

@@ -127,9 +127,13 @@ def initial_joints(episode: Episode) -> tuple[np.ndarray, float]:
 
 def validate_lever_position(position) -> np.ndarray:
     """The lever base as a float array, or ValueError if the arm cannot grasp it across the goal range."""
-    position = np.asarray(position, dtype=float)
+    given = position
+    try:
+        position = np.asarray(position, dtype=float)
+    except (TypeError, ValueError):
+        position = np.array([np.nan])
     if position.shape not in ((2,), (3,)) or not np.all(np.isfinite(position)):
-        raise ValueError(f"lever_position must be (x, y) or (x, y, z) in metres, got {position.tolist()}")
+        raise ValueError(f"lever_position must be (x, y) or (x, y, z) in metres, got {given!r}")
     if position.shape == (2,):
         position = np.append(position, 0.0)
     if abs(position[2]) > 1e-9:
