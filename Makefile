@@ -17,6 +17,7 @@ run: $(STAMP)
 	$(BIN)/lever-flow oracle --episodes 10
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated
 
 import typer
@@ -16,7 +16,7 @@ app = typer.Typer(
 )
 
 
-class Start(str, Enum):
+class Start(StrEnum):
     home = "home"
     grasp = "grasp"
 
@@ -30,7 +30,9 @@ def main() -> None:
 def oracle(
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to run.")] = 10,
     seed: Annotated[int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")] = 0,
-    start: Annotated[Start, typer.Option(help="Start each episode from home or grasping the lever.")] = Start.home,
+    start: Annotated[
+        Start, typer.Option(help="Start each episode from home or grasping the lever.")
+    ] = Start.home,
     gui: Annotated[bool, typer.Option(help="Show PyBullet's window.")] = False,
 ) -> None:
     """Roll out the scripted oracle in PyBullet and print each episode's final lever-angle error."""
@@ -53,8 +55,9 @@ def oracle(
             )
     finally:
         env.close()
-    typer.echo(f"success rate {successes / episodes:.2f} over {episodes} episodes "
-               f"(threshold {threshold} rad)")
+    typer.echo(
+        f"success rate {successes / episodes:.2f} over {episodes} episodes (threshold {threshold} rad)"
+    )
 
 
 if __name__ == "__main__":

@@ -16,7 +16,10 @@ from envs.params import ARM, ARM_JOINT_NAMES, END_EFFECTOR_LINK
 _J1, _J2, _J3, _J4 = (ARM.joint(n) for n in ARM_JOINT_NAMES)
 _EE = next(j for j in ARM.joints if j.child == END_EFFECTOR_LINK)
 
-SHOULDER = (_J1.xyz[0] + _J2.xyz[0], _J1.xyz[2] + _J2.xyz[2])  # joint2 axis in the arm plane (rho, z)
+SHOULDER = (
+    _J1.xyz[0] + _J2.xyz[0],
+    _J1.xyz[2] + _J2.xyz[2],
+)  # joint2 axis in the arm plane (rho, z)
 UPPER_ARM = (_J3.xyz[0], _J3.xyz[2])  # joint2 -> joint3 at q = 0: (0.024, 0.128)
 FOREARM = _J4.xyz[0]  # joint3 -> joint4: 0.124
 WRIST = _EE.xyz[0]  # joint4 -> end effector: 0.126

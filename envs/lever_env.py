@@ -47,7 +47,13 @@ class LeverEnv(gym.Env):
         super().reset(seed=seed)
         self.episode = task.sample_episode(self.np_random, self.config, options)
         arm, gripper = task.initial_joints(self.episode)
-        self.sim.reset(self.episode.lever_position, self.episode.heading, self.episode.lever_angle, arm, gripper)
+        self.sim.reset(
+            self.episode.lever_position,
+            self.episode.heading,
+            self.episode.lever_angle,
+            arm,
+            gripper,
+        )
         self._steps = 0
         self._state = self.sim.state()
         return self._observation(), self._info()
@@ -75,7 +81,11 @@ class LeverEnv(gym.Env):
     def _observation(self) -> dict[str, np.ndarray]:
         s = self._state
         observation = task.observation(
-            s.joint_positions, s.joint_velocities, self.episode.lever_position, s.end_effector, s.lever_angle
+            s.joint_positions,
+            s.joint_velocities,
+            self.episode.lever_position,
+            s.end_effector,
+            s.lever_angle,
         )
         return {
             "observation": observation,
@@ -85,4 +95,7 @@ class LeverEnv(gym.Env):
 
     def _info(self) -> dict:
         error = abs(self._state.lever_angle - self.episode.goal)
-        return {"is_success": bool(error < self.config.success_threshold), "lever_angle_error": float(error)}
+        return {
+            "is_success": bool(error < self.config.success_threshold),
+            "lever_angle_error": float(error),
+        }

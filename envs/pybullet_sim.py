@@ -59,6 +59,7 @@ class PyBulletSim:
         with _quiet():
             self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
         c = self.client
+        self.client_id = c._client  # BulletClient's connection id, for the direct calls below
         c.setTimeStep(TIMESTEP)
         # order contact pairs independently of history: the same reset then gives the same trajectory
         c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
@@ -75,8 +76,13 @@ class PyBulletSim:
         lever_joint = LEVER.joint("lever_joint")
         # Coulomb friction at the lever axis as PyBullet models it: a velocity motor holding zero speed
         # with the friction torque as its force limit; viscous damping as joint damping.
-        c.setJointMotorControl2(self.lever, self.lever_joint_id, pybullet.VELOCITY_CONTROL,
-                                targetVelocity=0.0, force=lever_joint.friction)
+        c.setJointMotorControl2(
+            self.lever,
+            self.lever_joint_id,
+            pybullet.VELOCITY_CONTROL,
+            targetVelocity=0.0,
+            force=lever_joint.friction,
+        )
         c.changeDynamics(self.lever, self.lever_joint_id, jointDamping=lever_joint.damping)
         for joint_id in self.joint_ids:
             c.changeDynamics(self.arm, joint_id, jointDamping=0.0)
@@ -90,8 +96,9 @@ class PyBulletSim:
         c.restoreState(self._initial)
         # PyBullet places a base by its centre of mass, not its URDF frame: shift by the COM offset
         orientation = c.getQuaternionFromEuler((0.0, 0.0, heading))
-        com, _ = c.multiplyTransforms([float(v) for v in lever_position], orientation, self._lever_com,
-                                      (0, 0, 0, 1))
+        com, _ = c.multiplyTransforms(
+            [float(v) for v in lever_position], orientation, self._lever_com, (0, 0, 0, 1)
+        )
         c.resetBasePositionAndOrientation(self.lever, com, orientation)
         c.resetJointState(self.lever, self.lever_joint_id, float(lever_angle), 0.0)
         positions = [*map(float, arm_joints), float(gripper), float(gripper)]
@@ -99,26 +106,38 @@ class PyBulletSim:
             c.resetJointState(self.arm, joint_id, position, 0.0)
         self.command(positions)
 
+    # The hot path calls pybullet's functions directly: BulletClient's attribute lookup costs more per
+    # call than a physics substep's share of the env's budget.
+
     def step(self, arm_targets, gripper_target) -> None:
         self.command([*map(float, arm_targets), float(gripper_target), float(gripper_target)])
         for _ in range(self.substeps):
-            self.client.stepSimulation()
+            pybullet.stepSimulation(physicsClientId=self.client_id)
 
     def command(self, targets: list[float]) -> None:
         """Set the servo targets (joint1..4, both fingers) without stepping."""
         for joint_id, target, force, speed in zip(self.joint_ids, targets, _FORCES, _SPEEDS):
-            self.client.setJointMotorControl2(self.arm, joint_id, pybullet.POSITION_CONTROL,
-                                              targetPosition=target, force=force, maxVelocity=speed)
+            pybullet.setJointMotorControl2(
+                self.arm,
+                joint_id,
+                pybullet.POSITION_CONTROL,
+                targetPosition=target,
+                force=force,
+                maxVelocity=speed,
+                physicsClientId=self.client_id,
+            )
 
     def state(self) -> SimState:
-        c = self.client
-        joints = c.getJointStates(self.arm, self.joint_ids)
-        end_effector = c.getLinkState(self.arm, self.end_effector_id, computeForwardKinematics=True)[4]
+        cid = self.client_id
+        joints = pybullet.getJointStates(self.arm, self.joint_ids, physicsClientId=cid)
+        end_effector = pybullet.getLinkState(
+            self.arm, self.end_effector_id, computeForwardKinematics=True, physicsClientId=cid
+        )[4]
         return SimState(
             joint_positions=np.array([j[0] for j in joints]),
             joint_velocities=np.array([j[1] for j in joints]),
             end_effector=np.array(end_effector),
-            lever_angle=float(c.getJointState(self.lever, self.lever_joint_id)[0]),
+            lever_angle=pybullet.getJointState(self.lever, self.lever_joint_id, physicsClientId=cid)[0],
         )
 
     def render(self, width: int, height: int) -> np.ndarray:
@@ -141,5 +160,3 @@ class LeverPyBulletEnv(LeverEnv):
     def __init__(self, config: TaskConfig | None = None, render_mode: str | None = None):
         config = config or TaskConfig()
         super().__init__(PyBulletSim(config.control_period, gui=render_mode == "human"), config, render_mode)
-
-

@@ -32,9 +32,14 @@ ACTION_SIZE = 4
 STATE_NAMES = (
     *(f"{j}_pos" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
     *(f"{j}_vel" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
-    "lever_x", "lever_y", "lever_z",
-    "ee_minus_lever_x", "ee_minus_lever_y", "ee_minus_lever_z",
-    "lever_angle", "goal_angle",
+    "lever_x",
+    "lever_y",
+    "lever_z",
+    "ee_minus_lever_x",
+    "ee_minus_lever_y",
+    "ee_minus_lever_z",
+    "lever_angle",
+    "goal_angle",
 )
 ACTION_NAMES = ("delta_joint2", "delta_joint3", "delta_joint4", "gripper")
 START_KINDS = ("home", "grasp")
@@ -80,7 +85,11 @@ def handle_position(lever_position: np.ndarray, heading: float, angle: float) ->
     """World position of the handle's centre for a lever whose plane faces ``heading``."""
     along = LEVER_LENGTH * math.sin(angle)
     return np.asarray(lever_position, dtype=float) + np.array(
-        [along * math.cos(heading), along * math.sin(heading), LEVER_PIVOT_HEIGHT + LEVER_LENGTH * math.cos(angle)]
+        [
+            along * math.cos(heading),
+            along * math.sin(heading),
+            LEVER_PIVOT_HEIGHT + LEVER_LENGTH * math.cos(angle),
+        ]
     )
 
 
@@ -143,8 +152,8 @@ def validate_lever_position(position) -> np.ndarray:
         if grasp_joints(position, heading, angle) is None:
             distance = math.hypot(position[0], position[1])
             raise ValueError(
-                f"lever_position {position[:2].round(3).tolist()} (distance {distance:.3f} m) is out of reach: "
-                f"the handle at {angle:+.1f} rad cannot be grasped"
+                f"lever_position {position[:2].round(3).tolist()} (distance {distance:.3f} m) is out of "
+                f"reach: the handle at {angle:+.1f} rad cannot be grasped"
             )
     return position
 
@@ -195,7 +204,13 @@ def observation(
 ) -> np.ndarray:
     """The 19-dim observation in SPEC §1 order (the goal is appended separately)."""
     return np.concatenate(
-        [joint_positions, joint_velocities, lever_position, end_effector - lever_position, [lever_angle]]
+        [
+            joint_positions,
+            joint_velocities,
+            lever_position,
+            end_effector - lever_position,
+            [lever_angle],
+        ]
     ).astype(np.float32)
 
 
@@ -204,6 +219,9 @@ def joint_targets(
 ) -> tuple[np.ndarray, float]:
     """Targets for joints 2–4 (current + a_s·a, within limits) and the fingers (a4 >= 0 opens)."""
     action = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-    targets = np.clip(arm_positions[1:4] + config.action_scale * action[:3], kinematics.ARM_LOWER,
-                      kinematics.ARM_UPPER)
+    targets = np.clip(
+        arm_positions[1:4] + config.action_scale * action[:3],
+        kinematics.ARM_LOWER,
+        kinematics.ARM_UPPER,
+    )
     return targets, GRIPPER_OPEN if action[3] >= 0 else GRIPPER_CLOSED

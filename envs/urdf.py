@@ -61,10 +61,15 @@ def to_urdf(model: Model) -> str:
         if joint.kind == "fixed":
             continue
         ET.SubElement(element, "axis", xyz=_fmt(joint.axis))
-        ET.SubElement(element, "limit", lower=f"{joint.lower:.9g}", upper=f"{joint.upper:.9g}",
-                      effort=f"{joint.effort:.9g}", velocity=f"{joint.velocity:.9g}")
-        ET.SubElement(element, "dynamics", damping=f"{joint.damping:.9g}",
-                      friction=f"{joint.friction:.9g}")
+        ET.SubElement(
+            element,
+            "limit",
+            lower=f"{joint.lower:.9g}",
+            upper=f"{joint.upper:.9g}",
+            effort=f"{joint.effort:.9g}",
+            velocity=f"{joint.velocity:.9g}",
+        )
+        ET.SubElement(element, "dynamics", damping=f"{joint.damping:.9g}", friction=f"{joint.friction:.9g}")
         if joint.mimic:
             ET.SubElement(element, "mimic", joint=joint.mimic, multiplier="1", offset="0")
     ET.indent(robot)

@@ -18,7 +18,9 @@ def test_end_effector_at_zero_is_the_published_point():
 def test_upper_arm_offset_and_reach_match_robotis():
     assert kinematics.UPPER_ARM_LENGTH == pytest.approx(0.13023, abs=1e-5)
     assert kinematics.UPPER_ARM_OFFSET == pytest.approx(0.1853, abs=1e-4)
-    assert kinematics.UPPER_ARM_LENGTH + kinematics.FOREARM + kinematics.WRIST == pytest.approx(0.380, abs=1e-3)
+    assert kinematics.UPPER_ARM_LENGTH + kinematics.FOREARM + kinematics.WRIST == pytest.approx(
+        0.380, abs=1e-3
+    )
 
 
 def test_pybullet_end_effector_matches_analytic_fk_at_50_random_configurations():

@@ -14,12 +14,22 @@ def test_robotis_joint_and_link_names():
     root = ET.fromstring(urdf.to_urdf(params.ARM))
     joints = {j.get("name"): j.get("type") for j in root.iter("joint")}
     assert joints == {
-        "joint1": "revolute", "joint2": "revolute", "joint3": "revolute", "joint4": "revolute",
-        "gripper_left_joint": "prismatic", "gripper_right_joint": "prismatic",
+        "joint1": "revolute",
+        "joint2": "revolute",
+        "joint3": "revolute",
+        "joint4": "revolute",
+        "gripper_left_joint": "prismatic",
+        "gripper_right_joint": "prismatic",
         "end_effector_joint": "fixed",
     }
     links = {link.get("name") for link in root.iter("link")}
-    assert {"link1", "link5", "gripper_left_link", "gripper_right_link", "end_effector_link"} <= links
+    assert {
+        "link1",
+        "link5",
+        "gripper_left_link",
+        "gripper_right_link",
+        "end_effector_link",
+    } <= links
     right = next(j for j in root.iter("joint") if j.get("name") == "gripper_right_joint")
     assert right.find("mimic").get("joint") == "gripper_left_joint"
 
