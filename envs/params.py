@@ -113,6 +113,36 @@ _FINGER_INERTIAL = Inertial(1.0e-3, (0.0, 0.0, 0.0), (1e-6, 0.0, 0.0, 1e-6, 0.0,
 _GREY = (0.75, 0.75, 0.78, 1.0)
 _DARK = (0.25, 0.25, 0.28, 1.0)
 
+
+def _servo(name: str, parent: str, child: str, xyz: Vec3, axis: Vec3, lower: float, upper: float) -> Joint:
+    """A revolute joint driven by an XM430-W350."""
+    return Joint(
+        name, "revolute", parent, child, xyz, axis, lower, upper, XM430_STALL_TORQUE, XM430_MAX_SPEED
+    )
+
+
+def _finger(name: str, child: str, xyz: Vec3, axis: Vec3, mimic: str | None = None) -> Joint:
+    """A prismatic finger on link5; both fingers are driven by the gripper servo."""
+    return Joint(
+        name,
+        "prismatic",
+        "link5",
+        child,
+        xyz,
+        axis,
+        GRIPPER_CLOSED,
+        GRIPPER_OPEN,
+        GRIPPER_FORCE,
+        GRIPPER_SPEED,
+        mimic=mimic,
+    )
+
+
+def _finger_link(name: str) -> Link:
+    size = (FINGER_LENGTH, FINGER_THICKNESS, FINGER_HEIGHT)
+    return Link(name, _FINGER_INERTIAL, (Box(size, (FINGER_LENGTH / 2, 0.0, 0.0)),), friction=FINGER_FRICTION)
+
+
 ARM = Model(
     name="open_manipulator_x",
     links=(
@@ -187,100 +217,31 @@ ARM = Model(
             (Box((0.066, 0.050, 0.030), (0.045, 0.0, 0.0)),),
             _DARK,
         ),
-        Link(
-            "gripper_left_link",
-            _FINGER_INERTIAL,
-            (Box((FINGER_LENGTH, FINGER_THICKNESS, FINGER_HEIGHT), (FINGER_LENGTH / 2, 0.0, 0.0)),),
-            friction=FINGER_FRICTION,
-        ),
-        Link(
-            "gripper_right_link",
-            _FINGER_INERTIAL,
-            (Box((FINGER_LENGTH, FINGER_THICKNESS, FINGER_HEIGHT), (FINGER_LENGTH / 2, 0.0, 0.0)),),
-            friction=FINGER_FRICTION,
-        ),
+        _finger_link("gripper_left_link"),
+        _finger_link("gripper_right_link"),
         # A massless frame in ROBOTIS's model; engines want a mass, so a negligible one.
         Link(
             END_EFFECTOR_LINK,
             Inertial(1.0e-6, (0.0, 0.0, 0.0), (1e-10, 0.0, 0.0, 1e-10, 0.0, 1e-10)),
         ),
     ),
+    # fmt: off
     joints=(
-        Joint(
-            "joint1",
-            "revolute",
-            "link1",
-            "link2",
-            (0.012, 0.0, 0.017),
-            (0, 0, 1),
-            -math.pi,
-            math.pi,
-            XM430_STALL_TORQUE,
-            XM430_MAX_SPEED,
-        ),
-        Joint(
-            "joint2",
-            "revolute",
-            "link2",
-            "link3",
-            (0.0, 0.0, 0.0595),
-            (0, 1, 0),
-            -1.5,
-            1.5,
-            XM430_STALL_TORQUE,
-            XM430_MAX_SPEED,
-        ),
-        Joint(
-            "joint3",
-            "revolute",
-            "link3",
-            "link4",
-            (0.024, 0.0, 0.128),
-            (0, 1, 0),
-            -1.5,
-            1.4,
-            XM430_STALL_TORQUE,
-            XM430_MAX_SPEED,
-        ),
-        Joint(
-            "joint4",
-            "revolute",
-            "link4",
-            "link5",
-            (0.124, 0.0, 0.0),
-            (0, 1, 0),
-            -1.7,
-            1.97,
-            XM430_STALL_TORQUE,
-            XM430_MAX_SPEED,
-        ),
-        Joint(
-            "gripper_left_joint",
-            "prismatic",
-            "link5",
-            "gripper_left_link",
-            (0.0817, 0.021, 0.0),
-            (0, 1, 0),
-            GRIPPER_CLOSED,
-            GRIPPER_OPEN,
-            GRIPPER_FORCE,
-            GRIPPER_SPEED,
-        ),
-        Joint(
+        _servo("joint1", "link1", "link2", (0.012, 0.0, 0.017), (0, 0, 1), -math.pi, math.pi),
+        _servo("joint2", "link2", "link3", (0.0, 0.0, 0.0595), (0, 1, 0), -1.5, 1.5),
+        _servo("joint3", "link3", "link4", (0.024, 0.0, 0.128), (0, 1, 0), -1.5, 1.4),
+        _servo("joint4", "link4", "link5", (0.124, 0.0, 0.0), (0, 1, 0), -1.7, 1.97),
+        _finger("gripper_left_joint", "gripper_left_link", (0.0817, 0.021, 0.0), (0, 1, 0)),
+        _finger(
             "gripper_right_joint",
-            "prismatic",
-            "link5",
             "gripper_right_link",
             (0.0817, -0.021, 0.0),
             (0, -1, 0),
-            GRIPPER_CLOSED,
-            GRIPPER_OPEN,
-            GRIPPER_FORCE,
-            GRIPPER_SPEED,
             mimic="gripper_left_joint",
         ),
         Joint("end_effector_joint", "fixed", "link5", END_EFFECTOR_LINK, (0.126, 0.0, 0.0)),
     ),
+    # fmt: on
 )
 
 # --- The lever (ours) ------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from envs import task
 from envs.params import GRIPPER_CLOSED, LEVER_LIMIT
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")  # unbounded by design
 def test_check_env_passes(env):
     check_env(env, skip_render_check=True)
 
