@@ -1,6 +1,7 @@
 """Robot and lever descriptions, the lever task, and its simulated environments.
 
-Importing ``envs`` registers ``lever_flow/LeverPyBullet-v0`` with Gymnasium.
+Importing ``envs`` registers ``lever_flow/LeverPyBullet-v0`` and ``lever_flow/LeverMuJoCo-v0`` with
+Gymnasium.
 """
 
 import gymnasium
@@ -10,5 +11,10 @@ from envs.task import TaskConfig
 gymnasium.register(
     id="lever_flow/LeverPyBullet-v0",
     entry_point="envs.pybullet_sim:LeverPyBulletEnv",
+    max_episode_steps=TaskConfig.horizon,
+)
+gymnasium.register(
+    id="lever_flow/LeverMuJoCo-v0",
+    entry_point="envs.mujoco_sim:LeverMuJoCoEnv",
     max_episode_steps=TaskConfig.horizon,
 )

@@ -96,6 +96,12 @@ FINGER_FRICTION = 1.2  # ours: rubber-like pads
 # armature). Engines without armature add it to the finger's mass: a 1 g finger alone cannot hold a grip
 # force against a contact in PyBullet's solver.
 GRIPPER_ARMATURE = 0.02  # kg
+# Servo models as ROBOTIS's own MuJoCo model of the arm has them: position servos of stiffness 50 N·m/rad,
+# critically damped, with rotor inertia (armature) and friction at each arm joint.
+ARM_SERVO_KP = 50.0  # N·m/rad
+ARM_ARMATURE = 0.1  # kg·m²
+ARM_FRICTIONLOSS = 0.1  # N·m
+GRIPPER_SERVO_KP = 2000.0  # N/m (ours): stiff enough that a closing gripper pinches with its full force
 
 ARM_JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4")
 GRIPPER_JOINT_NAMES = ("gripper_left_joint", "gripper_right_joint")
