@@ -15,11 +15,17 @@ from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN
 
 _STANDOFF = 0.045  # m the end effector backs off the handle along its axis before and after grasping
 _REACHED = 0.02  # rad: joints this close to their target count as there
+_PASSING = 0.05  # rad: ... and this close to a waypoint
+_SETTLED_SPEED = 0.05  # rad/s: joints slower than this have stopped moving
+_SETTLED_ERROR = 0.06  # rad: ...and count as there when this close
 _CLOSE_STEPS = 8  # control periods the fingers get at most to close on the handle
 _HALF_OPEN = (GRIPPER_OPEN + GRIPPER_CLOSED) / 2
 _OPEN_STEPS = 3
-_TURN_STEP = 0.08  # rad of lever angle commanded ahead of the measured one while turning
-_HOLD_TOLERANCE = 0.008  # rad: turning stops this close to the goal
+_MAX_LEAD = 0.15  # rad the commanded lever angle may run ahead of the measured one
+_NEAR_GOAL = 0.05  # rad: inside this the integral acts...
+_INTEGRAL_GAIN = 0.3  # ...adding this fraction of the error per step
+_HOLD_TOLERANCE = 0.008  # rad: turning stops this close to the goal...
+_STILL = 0.002  # rad per step: ...once the lever has come to rest
 _REGRASP_ERROR = 0.018  # rad: after letting go, a lever further than this from the goal is grasped again
 
 
@@ -34,6 +40,9 @@ class OracleController:
         self.phase = "start"
         self._timer = 0
         self._pitch = math.pi / 2
+        self._command = 0.0  # lever angle the turn is heading for
+        self._bias = 0.0  # integral correction of that angle
+        self._last_angle = math.nan
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         o = obs["observation"].astype(float)
@@ -51,25 +60,31 @@ class OracleController:
                 self._pitch = float(q[1] + q[2] + q[3])
 
         gripper = GRIPPER_OPEN
+        target = None
         if self.phase == "approach":
             target = self._joints_for(lever_position, heading, lever_angle, standoff=_STANDOFF)
-            if self._at(q, target):
+            if self._at(o, target, _PASSING):  # the standoff is a waypoint: pass it, don't stop there
                 self.phase = "insert"
         elif self.phase == "insert":
             target = self._joints_for(lever_position, heading, lever_angle)
-            if self._at(q, target, 0.01):
+            if self._at(o, target, 0.01):
                 self.phase, self._timer = "close", 0
         elif self.phase == "close":
             target, gripper = self._joints_for(lever_position, heading, lever_angle), GRIPPER_CLOSED
             self._timer += 1
             closed = self._timer >= 2 and abs(o[10]) < 0.01  # fingers stopped: on the handle
             if closed or self._timer >= _CLOSE_STEPS:
-                self.phase = "turn"
+                self.phase, self._bias = "turn", 0.0
         elif self.phase == "turn":
+            # Head for the goal, never more than _MAX_LEAD ahead of the lever; near it, a slow integral
+            # takes out what a sagging or lagging arm leaves.
             gripper = GRIPPER_CLOSED
-            commanded = lever_angle + float(np.clip(error, -_TURN_STEP, _TURN_STEP))
-            target = self._joints_for(lever_position, heading, commanded)
-            if abs(error) < _HOLD_TOLERANCE:
+            if abs(error) < _NEAR_GOAL:
+                self._bias += _INTEGRAL_GAIN * error
+            self._command = float(np.clip(goal + self._bias, lever_angle - _MAX_LEAD, lever_angle + _MAX_LEAD))
+            target = self._joints_for(lever_position, heading, self._command)
+            still = abs(lever_angle - self._last_angle) < _STILL
+            if abs(error) < _HOLD_TOLERANCE and still:
                 self.phase, self._timer = "release", 0
         elif self.phase == "release":
             target = self._joints_for(lever_position, heading, lever_angle)
@@ -78,9 +93,10 @@ class OracleController:
                 self.phase = "retreat"
         else:  # retreat, then wait; grasp again if the lever is not where it should be
             target = self._joints_for(lever_position, heading, lever_angle, standoff=_STANDOFF)
-            if self._at(q, target) and abs(error) > _REGRASP_ERROR:
+            if self._at(o, target) and abs(error) > _REGRASP_ERROR:
                 self.phase = "insert"
 
+        self._last_angle = lever_angle
         action = np.zeros(task.ACTION_SIZE, dtype=np.float32)
         if target is not None:  # scaled as a whole, so the joints move along the planned direction
             step = (target - q[1:4]) / self.config.action_scale
@@ -98,8 +114,13 @@ class OracleController:
         return joints
 
     @staticmethod
-    def _at(q: np.ndarray, target: np.ndarray | None, tolerance: float = _REACHED) -> bool:
-        return target is not None and bool(np.max(np.abs(target - q[1:4])) < tolerance)
+    def _at(o: np.ndarray, target: np.ndarray | None, tolerance: float = _REACHED) -> bool:
+        """Joints 2–4 at ``target``, or settled close to it (a compliant servo sags under gravity)."""
+        if target is None:
+            return False
+        error = float(np.max(np.abs(target - o[1:4])))
+        settled = float(np.max(np.abs(o[7:10]))) < _SETTLED_SPEED
+        return error < tolerance or (settled and error < _SETTLED_ERROR)
 
 
 def rollout(env, controller: OracleController, seed: int | None = None, options: dict | None = None):
