@@ -45,7 +45,12 @@ def _fmt(values) -> str:
 
 def _geoms(body: ET.Element, link: Link, contact: dict[str, str]) -> None:
     for i, shape in enumerate(link.shapes):
-        attributes = {"name": f"{link.name}_geom{i}", "pos": _fmt(shape.xyz), "rgba": _fmt(link.rgba), **contact}
+        attributes = {
+            "name": f"{link.name}_geom{i}",
+            "pos": _fmt(shape.xyz),
+            "rgba": _fmt(link.rgba),
+            **contact,
+        }
         if isinstance(shape, Box):
             attributes |= {"type": "box", "size": _fmt(s / 2 for s in shape.size)}
         elif isinstance(shape, Sphere):
@@ -68,8 +73,12 @@ def _inertial(body: ET.Element, link: Link) -> None:
 
 def _joint_attributes(model: Model, name: str) -> dict[str, str]:
     joint = model.joint(name)
-    attributes = {"name": name, "type": "hinge" if joint.kind == "revolute" else "slide", "axis": _fmt(joint.axis),
-                  "range": _fmt((joint.lower, joint.upper))}
+    attributes = {
+        "name": name,
+        "type": "hinge" if joint.kind == "revolute" else "slide",
+        "axis": _fmt(joint.axis),
+        "range": _fmt((joint.lower, joint.upper)),
+    }
     if joint.friction:
         attributes["frictionloss"] = f"{joint.friction:.9g}"
     if joint.damping:
@@ -109,19 +118,34 @@ def to_mjcf() -> str:
     ET.SubElement(mujoco, "compiler", angle="radian", autolimits="true")
     # noslip removes the creep of MuJoCo's soft friction: without it a released lever slides down under
     # gravity (0.15 rad in 1.5 s at 1 rad) and a pinched handle slips between the fingers.
-    ET.SubElement(mujoco, "option", timestep=f"{TIMESTEP:.9g}", integrator="implicitfast", cone="elliptic",
-                  noslip_iterations=str(NOSLIP_ITERATIONS))
+    ET.SubElement(
+        mujoco,
+        "option",
+        timestep=f"{TIMESTEP:.9g}",
+        integrator="implicitfast",
+        cone="elliptic",
+        noslip_iterations=str(NOSLIP_ITERATIONS),
+    )
     default = ET.SubElement(mujoco, "default")
     ET.SubElement(default, "geom", solref=_CONTACT_SOLREF, solimp=_CONTACT_SOLIMP)
     visual = ET.SubElement(mujoco, "visual")
     ET.SubElement(visual, "global", offwidth="640", offheight="480")
     worldbody = ET.SubElement(mujoco, "worldbody")
     ET.SubElement(worldbody, "light", pos="0 0 1.5", dir="0 0 -1", directional="true")
-    ET.SubElement(worldbody, "geom", name="table", type="plane", size="1 1 0.01", rgba="0.9 0.9 0.85 1",
-                  **_WORLD_CONTACT)
+    ET.SubElement(
+        worldbody,
+        "geom",
+        name="table",
+        type="plane",
+        size="1 1 0.01",
+        rgba="0.9 0.9 0.85 1",
+        **_WORLD_CONTACT,
+    )
     _root(worldbody, ARM, _ARM_CONTACT)
     _root(worldbody, LEVER, _WORLD_CONTACT)  # moved to each episode's lever position at reset
-    ET.SubElement(worldbody, "camera", name="overview", pos="0.75 -0.55 0.45", xyaxes="0.59 0.81 0 -0.3 0.22 0.93")
+    ET.SubElement(
+        worldbody, "camera", name="overview", pos="0.75 -0.55 0.45", xyaxes="0.59 0.81 0 -0.3 0.22 0.93"
+    )
 
     equality = ET.SubElement(mujoco, "equality")  # one servo drives both fingers
     left, right = GRIPPER_JOINT_NAMES
@@ -130,13 +154,28 @@ def to_mjcf() -> str:
     actuator = ET.SubElement(mujoco, "actuator")
     for name in ARM_JOINT_NAMES:
         joint = ARM.joint(name)
-        ET.SubElement(actuator, "position", name=name, joint=name, kp=f"{ARM_SERVO_KP:.9g}", dampratio="1",
-                      ctrlrange=_fmt((joint.lower, joint.upper)), forcerange=_fmt((-joint.effort, joint.effort)))
+        ET.SubElement(
+            actuator,
+            "position",
+            name=name,
+            joint=name,
+            kp=f"{ARM_SERVO_KP:.9g}",
+            dampratio="1",
+            ctrlrange=_fmt((joint.lower, joint.upper)),
+            forcerange=_fmt((-joint.effort, joint.effort)),
+        )
     finger = ARM.joint(left)
     # The servo pushes both fingers through the coupling: twice one finger's force.
-    ET.SubElement(actuator, "position", name="gripper", joint=left, kp=f"{GRIPPER_SERVO_KP:.9g}", dampratio="1",
-                  ctrlrange=_fmt((finger.lower, finger.upper)),
-                  forcerange=_fmt((-2 * GRIPPER_FORCE, 2 * GRIPPER_FORCE)))
+    ET.SubElement(
+        actuator,
+        "position",
+        name="gripper",
+        joint=left,
+        kp=f"{GRIPPER_SERVO_KP:.9g}",
+        dampratio="1",
+        ctrlrange=_fmt((finger.lower, finger.upper)),
+        forcerange=_fmt((-2 * GRIPPER_FORCE, 2 * GRIPPER_FORCE)),
+    )
     ET.indent(mujoco)
     return ET.tostring(mujoco, encoding="unicode") + "\n"
 

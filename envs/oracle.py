@@ -81,7 +81,9 @@ class OracleController:
             gripper = GRIPPER_CLOSED
             if abs(error) < _NEAR_GOAL:
                 self._bias += _INTEGRAL_GAIN * error
-            self._command = float(np.clip(goal + self._bias, lever_angle - _MAX_LEAD, lever_angle + _MAX_LEAD))
+            self._command = float(
+                np.clip(goal + self._bias, lever_angle - _MAX_LEAD, lever_angle + _MAX_LEAD)
+            )
             target = self._joints_for(lever_position, heading, self._command)
             still = abs(lever_angle - self._last_angle) < _STILL
             if abs(error) < _HOLD_TOLERANCE and still:

@@ -3,7 +3,7 @@
 from envs.oracle import OracleController, rollout
 
 
-def test_oracle_succeeds_from_home_in_at_least_90_percent_of_100_seeded_episodes(env):
+def test_oracle_succeeds_from_home_in_at_least_90_percent_of_100_seeded_episodes(env):  # both back-ends
     controller = OracleController(env.config)
     results = [rollout(env, controller, seed=seed, options={"start": "home"}) for seed in range(100)]
     success_rate = sum(success for _, success in results) / len(results)

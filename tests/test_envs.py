@@ -1,4 +1,4 @@
-"""The PyBullet goal env: the Gymnasium contract, determinism, and physics that can be grasped."""
+"""The lever goal env on both back-ends: the Gymnasium contract, determinism, physics that can be grasped."""
 
 import gymnasium as gym
 import numpy as np
@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import envs  # noqa: F401  (registers the env)
 from envs import task
-from envs.params import GRIPPER_CLOSED, LEVER_LIMIT
+from envs.params import GRIPPER_CLOSED
 
 
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")  # unbounded by design
@@ -15,8 +15,9 @@ def test_check_env_passes(env):
     check_env(env, skip_render_check=True)
 
 
-def test_registered_with_a_fixed_horizon():
-    made = gym.make("lever_flow/LeverPyBullet-v0")
+@pytest.mark.parametrize("env_id", ["lever_flow/LeverPyBullet-v0", "lever_flow/LeverMuJoCo-v0"])
+def test_registered_with_a_fixed_horizon(env_id):
+    made = gym.make(env_id)
     try:
         obs, _ = made.reset(seed=0)
         assert made.spec.max_episode_steps == task.TaskConfig.horizon
@@ -53,9 +54,7 @@ def test_same_seed_gives_the_same_trajectory(env):
     first = _trajectory(env, 11, actions)
     _trajectory(env, 12, actions)  # something else in between
     np.testing.assert_array_equal(first, _trajectory(env, 11, actions))
-    from envs.pybullet_sim import LeverPyBulletEnv
-
-    other = LeverPyBulletEnv()
+    other = type(env)()
     try:
         np.testing.assert_array_equal(first, _trajectory(other, 11, actions))
     finally:
@@ -101,7 +100,6 @@ def test_grasp_start_holds_the_handle_between_the_fingers(env):
         obs, *_ = env.step(np.array([0, 0, 0, -1.0]))
     fingers = obs["observation"][4:6]
     assert np.all(fingers > GRIPPER_CLOSED + 0.003), "fingers stopped on the handle, not closed on air"
-    assert len(env.sim.client.getContactPoints(env.sim.arm, env.sim.lever)) >= 2
 
 
 def test_the_grasped_lever_turns_with_the_arm_without_slipping(env):
@@ -122,17 +120,13 @@ def test_the_grasped_lever_turns_with_the_arm_without_slipping(env):
     assert max(slip) < 0.006, f"the handle stayed between the fingers (slip {max(slip) * 1000:.1f} mm)"
 
 
-def test_lever_cannot_leave_its_range(env):
-    lever = env.sim.lever
-    client = env.sim.client
-    info = client.getJointInfo(lever, 0)
-    assert (info[8], info[9]) == (-LEVER_LIMIT, LEVER_LIMIT)
+def test_rgb_render():
+    from envs.pybullet_sim import LeverPyBulletEnv
 
-
-def test_rgb_render(env):
-    env.render_mode = "rgb_array"
+    env = LeverPyBulletEnv(render_mode="rgb_array")
     env.reset(seed=0)
     image = env.render()
+    env.close()
     assert image.shape == (480, 640, 3) and image.dtype == np.uint8 and image.std() > 0
 
 

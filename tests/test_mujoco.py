@@ -1,0 +1,90 @@
+"""The MuJoCo back-end against the one parameter module, the analytic kinematics and PyBullet."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from envs import kinematics, mjcf, params
+from envs.mujoco_sim import LeverMuJoCoEnv, MuJoCoSim
+from envs.pybullet_sim import LeverPyBulletEnv, PyBulletSim
+
+LOWER = np.array([-np.pi, -1.5, -1.5, -1.7])
+UPPER = np.array([np.pi, 1.5, 1.4, 1.97])
+
+
+def test_checked_in_scene_is_generated_from_params():
+    assert mjcf.SCENE_XML.read_text() == mjcf.to_mjcf(), "lever_scene.xml is stale: run `python -m envs.mjcf`"
+
+
+def test_servos_and_lever_carry_the_published_and_declared_values():
+    m = MuJoCoSim().model
+    for name in params.ARM_JOINT_NAMES:
+        actuator, joint = m.actuator(name), m.joint(name)
+        assert actuator.gainprm[0] == params.ARM_SERVO_KP
+        np.testing.assert_allclose(actuator.forcerange, [-4.1, 4.1])
+        assert m.dof_armature[joint.dofadr[0]] == params.ARM_ARMATURE
+        assert m.dof_frictionloss[joint.dofadr[0]] == params.ARM_FRICTIONLOSS
+    lever = m.joint("lever_joint")
+    assert m.dof_frictionloss[lever.dofadr[0]] == params.LEVER_FRICTION
+    assert m.dof_damping[lever.dofadr[0]] == params.LEVER_DAMPING
+    np.testing.assert_allclose(lever.range, [-params.LEVER_LIMIT, params.LEVER_LIMIT])
+    assert m.body("link3").mass[0] == pytest.approx(1.3850917e-01)
+
+
+def test_mujoco_end_effector_matches_analytic_fk_at_50_random_configurations():
+    sim = MuJoCoSim()
+    rng = np.random.default_rng(99)
+    for _ in range(50):
+        q = rng.uniform(LOWER, UPPER)
+        sim.reset(np.array([0.2, 0.0, 0.0]), 0.0, 0.0, q, 0.0)
+        np.testing.assert_allclose(sim.state().end_effector, kinematics.forward_kinematics(q), atol=1e-6)
+
+
+@pytest.mark.parametrize("start", ["home", "grasp"])
+def test_both_back_ends_observe_the_same_state_identically(start):
+    pybullet_env, mujoco_env = LeverPyBulletEnv(), LeverMuJoCoEnv()
+    try:
+        for seed in range(10):
+            a, _ = pybullet_env.reset(seed=seed, options={"start": start})
+            b, _ = mujoco_env.reset(seed=seed, options={"start": start})
+            for key in a:
+                np.testing.assert_allclose(a[key], b[key], atol=1e-4)
+    finally:
+        pybullet_env.close()
+        mujoco_env.close()
+
+
+def test_lever_pose_reaches_both_back_ends_alike():
+    position, heading, angle = np.array([0.21, 0.06, 0.0]), 0.28, -0.7
+    q = np.array([heading, 0.3, -0.2, 0.9])
+    pb, mj = PyBulletSim(), MuJoCoSim()
+    try:
+        pb.reset(position, heading, angle, q, 0.01)
+        mj.reset(position, heading, angle, q, 0.01)
+        a, b = pb.state(), mj.state()
+        assert a.lever_angle == pytest.approx(b.lever_angle, abs=1e-9)
+        np.testing.assert_allclose(a.end_effector, b.end_effector, atol=1e-6)
+        # the handle sits where the task says it does, in MuJoCo's own geometry
+        handle = mj.data.geom_xpos[mj.model.geom("lever_link_geom1").id]
+        from envs.task import handle_position
+
+        np.testing.assert_allclose(handle, handle_position(position, heading, angle), atol=1e-9)
+    finally:
+        pb.close()
+        mj.close()
+
+
+def test_one_servo_drives_both_fingers():
+    env = LeverMuJoCoEnv()
+    obs, _ = env.reset(seed=0)  # home: nothing between the fingers
+    for _ in range(10):
+        obs, *_ = env.step(np.array([0, 0, 0, -1.0]))
+    left, right = obs["observation"][4:6]
+    assert left == pytest.approx(right, abs=2e-4)
+    assert left == pytest.approx(params.GRIPPER_CLOSED, abs=1e-3)
+    env.close()
+
+
+def test_the_scene_loads_in_mujoco_directly():
+    model = mujoco.MjModel.from_xml_path(str(mjcf.SCENE_XML))
+    assert model.nu == 5 and model.neq == 1
