@@ -7,6 +7,7 @@ import numpy as np
 from gymnasium import spaces
 
 from envs import task
+from envs.randomization import Dynamics, sample_dynamics
 from envs.sim import LeverSim, SimState
 
 
@@ -36,8 +37,10 @@ class LeverEnv(gym.Env):
         )
         self.action_space = spaces.Box(-1.0, 1.0, shape=(task.ACTION_SIZE,), dtype=np.float32)
         self.episode: task.Episode | None = None
+        self.dynamics = Dynamics()
         self._steps = 0
         self._state: SimState | None = None
+        self._delayed_action: np.ndarray | None = None
 
     def compute_reward(self, achieved_goal, desired_goal, info=None):
         """Vectorised sparse reward, as HER needs it."""
@@ -45,22 +48,23 @@ class LeverEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.episode = task.sample_episode(self.np_random, self.config, options)
-        arm, gripper = task.initial_joints(self.episode)
+        episode = self.episode = task.sample_episode(self.np_random, self.config, options)
+        self.dynamics = sample_dynamics(self.np_random, self.config.randomization)
+        arm, gripper = task.initial_joints(episode)
         self.sim.reset(
-            self.episode.lever_position,
-            self.episode.heading,
-            self.episode.lever_angle,
-            arm,
-            gripper,
+            episode.lever_position, episode.heading, episode.lever_angle, arm, gripper, self.dynamics
         )
         self._steps = 0
         self._state = self.sim.state()
+        # with a one-step delay the first step applies "hold still, keep the gripper as it is"
+        self._delayed_action = np.array([0.0, 0.0, 0.0, 1.0 if episode.start == "home" else -1.0])
         return self._observation(), self._info()
 
     def step(self, action):
         if self.episode is None:
             raise RuntimeError("call reset() before step()")
+        if self.dynamics.action_delay:
+            action, self._delayed_action = self._delayed_action, np.asarray(action, dtype=float)
         arm_targets, gripper_target = task.joint_targets(self._state.joint_positions, action, self.config)
         self.sim.step(np.array([self.episode.heading, *arm_targets]), gripper_target)
         self._steps += 1
@@ -87,6 +91,9 @@ class LeverEnv(gym.Env):
             s.end_effector,
             s.lever_angle,
         )
+        if self.dynamics.observation_noise:  # sensing noise on what the policy sees; rewards stay true
+            noise = self.np_random.normal(0.0, self.dynamics.observation_noise, observation.shape)
+            observation = (observation + noise).astype(np.float32)
         return {
             "observation": observation,
             "achieved_goal": np.array([s.lever_angle], dtype=np.float32),

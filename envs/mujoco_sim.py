@@ -9,11 +9,26 @@ import numpy as np
 
 from envs.lever_env import LeverEnv
 from envs.mjcf import SCENE_XML
-from envs.params import ARM_JOINT_NAMES, END_EFFECTOR_LINK, GRIPPER_JOINT_NAMES, LEVER
+from envs.params import ARM_JOINT_NAMES, END_EFFECTOR_LINK, GRIPPER_JOINT_NAMES, LEVER, lever_inertial
+from envs.randomization import Dynamics
 from envs.sim import SimState
 from envs.task import TaskConfig
 
 _JOINTS = (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)
+# model arrays that dynamics randomisation writes; restored to their nominal values every reset
+_RANDOMISED = (
+    "dof_frictionloss",
+    "dof_damping",
+    "body_mass",
+    "body_ipos",
+    "body_inertia",
+    "geom_size",
+    "geom_pos",
+    "geom_aabb",
+    "geom_rbound",
+    "actuator_gainprm",
+    "actuator_biasprm",
+)
 
 
 class MuJoCoSim:
@@ -31,11 +46,21 @@ class MuJoCoSim:
         self._lever_qpos = int(lever_joint.qposadr[0])
         self._lever_base = m.body(LEVER.links[0].name).id
         self._end_effector = m.site(END_EFFECTOR_LINK).id
+        self._lever_dof = int(lever_joint.dofadr[0])
+        self._lever_link = m.body(LEVER.links[1].name).id
+        self._stick, self._handle = (m.geom(f"{LEVER.links[1].name}_geom{i}").id for i in range(2))
+        self._arm_actuators = [m.actuator(name).id for name in ARM_JOINT_NAMES]
+        self._nominal = {name: getattr(m, name).copy() for name in _RANDOMISED}
         self._renderer = None
-        self._viewer = mujoco.viewer.launch_passive(m, self.data) if gui else None
+        self._viewer = None
+        if gui:
+            from mujoco import viewer  # needs a display; imported only when asked for
 
-    def reset(self, lever_position, heading, lever_angle, arm_joints, gripper) -> None:
+            self._viewer = viewer.launch_passive(m, self.data)
+
+    def reset(self, lever_position, heading, lever_angle, arm_joints, gripper, dynamics=None) -> None:
         m, d = self.model, self.data
+        self._apply(dynamics or Dynamics())
         mujoco.mj_resetData(m, d)
         m.body_pos[self._lever_base] = lever_position
         m.body_quat[self._lever_base] = (math.cos(heading / 2), 0.0, 0.0, math.sin(heading / 2))
@@ -44,6 +69,30 @@ class MuJoCoSim:
         d.qpos[self._lever_qpos] = lever_angle
         d.ctrl[:] = positions[:5]
         mujoco.mj_forward(m, d)
+
+    def _apply(self, dynamics: Dynamics) -> None:
+        """This episode's lever and servo parameters, written over the nominal model."""
+        m = self.model
+        for name, value in self._nominal.items():
+            getattr(m, name)[:] = value
+        m.dof_frictionloss[self._lever_dof] = dynamics.lever_friction
+        m.dof_damping[self._lever_dof] = dynamics.lever_damping
+        inertial = lever_inertial(dynamics.handle_length, dynamics.lever_mass_scale)
+        m.body_mass[self._lever_link] = inertial.mass
+        m.body_ipos[self._lever_link] = inertial.com
+        ixx, _, _, iyy, _, izz = inertial.inertia
+        m.body_inertia[self._lever_link] = (ixx, iyy, izz)  # principal axes are the body's own (iquat = 1)
+        half = dynamics.handle_length / 2
+        m.geom_size[self._stick, 2] = half
+        m.geom_pos[self._stick, 2] = half
+        m.geom_aabb[self._stick, 5] = half
+        m.geom_rbound[self._stick] = float(np.linalg.norm(m.geom_size[self._stick]))
+        m.geom_pos[self._handle, 2] = dynamics.handle_length
+        gain = dynamics.actuator_gain_scale
+        for i in self._arm_actuators:  # stiffer or softer servos, still critically damped
+            m.actuator_gainprm[i, 0] *= gain
+            m.actuator_biasprm[i, 1] *= gain
+            m.actuator_biasprm[i, 2] *= gain**0.5
 
     def step(self, arm_targets, gripper_target) -> None:
         self.data.ctrl[:4] = arm_targets

@@ -269,16 +269,19 @@ HANDLE_FRICTION = 1.2
 _LEVER_BASE_SIZE = (0.040, 0.060, LEVER_PIVOT_HEIGHT - 0.015)  # post under the axis
 
 
-def _lever_inertial() -> Inertial:
-    """Stick (box) plus handle (solid ball) as one rigid body, about its own centre of mass."""
-    stick_size = (LEVER_STICK_WIDTH, LEVER_STICK_WIDTH, LEVER_LENGTH)
-    stick_z, handle_z = LEVER_LENGTH / 2, LEVER_LENGTH
-    mass = LEVER_STICK_MASS + HANDLE_MASS
-    com_z = (LEVER_STICK_MASS * stick_z + HANDLE_MASS * handle_z) / mass
-    sxx, syy, szz = _box_inertia(LEVER_STICK_MASS, stick_size)
-    ball = 0.4 * HANDLE_MASS * HANDLE_RADIUS**2
+def lever_inertial(length: float = LEVER_LENGTH, mass_scale: float = 1.0) -> Inertial:
+    """Stick (box) plus handle (solid ball) as one rigid body, about its own centre of mass.
+
+    ``length`` (pivot to handle) and ``mass_scale`` let dynamics randomisation vary the same lever.
+    """
+    stick_mass, handle_mass = LEVER_STICK_MASS * mass_scale, HANDLE_MASS * mass_scale
+    stick_z, handle_z = length / 2, length
+    mass = stick_mass + handle_mass
+    com_z = (stick_mass * stick_z + handle_mass * handle_z) / mass
+    sxx, syy, szz = _box_inertia(stick_mass, (LEVER_STICK_WIDTH, LEVER_STICK_WIDTH, length))
+    ball = 0.4 * handle_mass * HANDLE_RADIUS**2
     # parallel-axis shift of both parts to the common centre of mass (offsets along z only)
-    shift = LEVER_STICK_MASS * (stick_z - com_z) ** 2 + HANDLE_MASS * (handle_z - com_z) ** 2
+    shift = stick_mass * (stick_z - com_z) ** 2 + handle_mass * (handle_z - com_z) ** 2
     return Inertial(
         mass, (0.0, 0.0, com_z), (sxx + ball + shift, 0.0, 0.0, syy + ball + shift, 0.0, szz + ball)
     )
@@ -295,7 +298,7 @@ LEVER = Model(
         ),
         Link(
             "lever_link",
-            _lever_inertial(),
+            lever_inertial(),
             (
                 Box(
                     (LEVER_STICK_WIDTH, LEVER_STICK_WIDTH, LEVER_LENGTH),

@@ -91,7 +91,9 @@ class PyBulletSim:
             c.changeDynamics(self.arm, joint_id, mass=finger_mass + GRIPPER_ARMATURE)
         self._initial = c.saveState()
 
-    def reset(self, lever_position, heading, lever_angle, arm_joints, gripper) -> None:
+    def reset(self, lever_position, heading, lever_angle, arm_joints, gripper, dynamics=None) -> None:
+        if dynamics is not None and dynamics.changes_physics:
+            raise ValueError("dynamics randomisation is available in the MuJoCo back-end, not in PyBullet")
         c = self.client
         c.restoreState(self._initial)
         # PyBullet places a base by its centre of mass, not its URDF frame: shift by the COM offset
@@ -159,4 +161,6 @@ class LeverPyBulletEnv(LeverEnv):
 
     def __init__(self, config: TaskConfig | None = None, render_mode: str | None = None):
         config = config or TaskConfig()
+        if config.randomization.enabled:
+            raise ValueError("randomization.enabled: dynamics randomisation needs the MuJoCo back-end")
         super().__init__(PyBulletSim(config.control_period, gui=render_mode == "human"), config, render_mode)

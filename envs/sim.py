@@ -7,6 +7,8 @@ from typing import Protocol
 
 import numpy as np
 
+from envs.randomization import Dynamics
+
 
 @dataclass(frozen=True)
 class SimState:
@@ -28,8 +30,10 @@ class LeverSim(Protocol):
         lever_angle: float,
         arm_joints: np.ndarray,
         gripper: float,
+        dynamics: Dynamics,
     ) -> None:
-        """Put the lever base at ``lever_position`` facing ``heading``, and the joints where given."""
+        """Put the lever base at ``lever_position`` facing ``heading``, the joints where given, and give
+        the lever and servos this episode's ``dynamics`` (back-ends that cannot vary them refuse)."""
 
     def step(self, arm_targets: np.ndarray, gripper_target: float) -> None:
         """Drive joints 1–4 towards ``arm_targets`` and both fingers to ``gripper_target`` for one period."""

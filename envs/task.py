@@ -24,6 +24,7 @@ from envs.params import (
     LEVER_LENGTH,
     LEVER_PIVOT_HEIGHT,
 )
+from envs.randomization import DynamicsRandomization
 
 OBSERVATION_SIZE = 19
 STATE_SIZE = OBSERVATION_SIZE + 1
@@ -58,6 +59,7 @@ class TaskConfig:
     min_start_goal_gap: float = 0.4  # rad: |start - goal| must exceed this
     lever_distance: tuple[float, float] = (0.18, 0.26)  # m from the robot base (ours)
     lever_bearing: tuple[float, float] = (-0.5, 0.5)  # rad about the robot base (ours)
+    randomization: DynamicsRandomization = DynamicsRandomization()  # off unless enabled
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,80 @@
+"""Dynamics randomisation: per-episode draws of the lever, servos and sensing (the paper's proposal for
+closing its sim-to-real gap). Off by default; ranges are part of the task config."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from envs.params import LEVER_DAMPING, LEVER_FRICTION, LEVER_LENGTH
+
+Range = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class DynamicsRandomization:
+    """Ranges sampled uniformly, once per episode, when ``enabled``."""
+
+    enabled: bool = False
+    lever_friction: Range = (0.03, 0.08)  # N·m of Coulomb friction at the lever axis
+    lever_damping: Range = (0.005, 0.03)  # N·m·s/rad
+    lever_mass_scale: Range = (0.7, 1.5)  # times the stick's and handle's mass
+    handle_length: Range = (0.09, 0.11)  # m from the axis to the handle's centre
+    actuator_gain_scale: Range = (0.7, 1.3)  # times the arm servos' stiffness (damping stays critical)
+    observation_noise: Range = (0.0, 0.005)  # std of Gaussian noise added to each observation entry
+    action_delay_probability: float = 0.5  # chance that an episode applies each action one step late
+
+    def __post_init__(self):
+        for name in (
+            "lever_friction",
+            "lever_damping",
+            "lever_mass_scale",
+            "handle_length",
+            "actuator_gain_scale",
+            "observation_noise",
+        ):
+            low, high = getattr(self, name)
+            if not 0 <= low <= high:
+                raise ValueError(f"randomization {name}=({low}, {high}) must satisfy 0 <= low <= high")
+        if not 0 <= self.action_delay_probability <= 1:
+            raise ValueError(
+                f"randomization action_delay_probability={self.action_delay_probability} is not in [0, 1]"
+            )
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """One episode's physical parameters (the nominal model unless randomised)."""
+
+    lever_friction: float = LEVER_FRICTION
+    lever_damping: float = LEVER_DAMPING
+    lever_mass_scale: float = 1.0
+    handle_length: float = LEVER_LENGTH
+    actuator_gain_scale: float = 1.0
+    observation_noise: float = 0.0
+    action_delay: int = 0  # steps
+
+    @property
+    def changes_physics(self) -> bool:
+        """Whether a back-end has to vary its model (noise and delay are applied by the env)."""
+        nominal = Dynamics()
+        return any(getattr(self, f) != getattr(nominal, f) for f in _PHYSICAL)
+
+
+_PHYSICAL = ("lever_friction", "lever_damping", "lever_mass_scale", "handle_length", "actuator_gain_scale")
+
+
+def sample_dynamics(rng: np.random.Generator, ranges: DynamicsRandomization) -> Dynamics:
+    """One draw from ``ranges`` (the nominal model when randomisation is off)."""
+    if not ranges.enabled:
+        return Dynamics()
+    return Dynamics(
+        lever_friction=float(rng.uniform(*ranges.lever_friction)),
+        lever_damping=float(rng.uniform(*ranges.lever_damping)),
+        lever_mass_scale=float(rng.uniform(*ranges.lever_mass_scale)),
+        handle_length=float(rng.uniform(*ranges.handle_length)),
+        actuator_gain_scale=float(rng.uniform(*ranges.actuator_gain_scale)),
+        observation_noise=float(rng.uniform(*ranges.observation_noise)),
+        action_delay=int(rng.random() < ranges.action_delay_probability),
+    )

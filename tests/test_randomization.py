@@ -1,0 +1,120 @@
+"""Dynamics randomisation: seeded per-episode draws that reach MuJoCo's physics (off by default)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.pybullet_sim import LeverPyBulletEnv
+from envs.randomization import Dynamics, DynamicsRandomization
+from envs.task import TaskConfig
+
+ON = DynamicsRandomization(enabled=True)
+
+
+def make(**ranges) -> LeverMuJoCoEnv:
+    return LeverMuJoCoEnv(TaskConfig(randomization=dataclasses.replace(ON, **ranges)))
+
+
+def lever_model_values(env):
+    sim, m = env.sim, env.sim.model
+    return {
+        "friction": m.dof_frictionloss[sim._lever_dof],
+        "damping": m.dof_damping[sim._lever_dof],
+        "mass": m.body_mass[sim._lever_link],
+        "kp": m.actuator_gainprm[sim._arm_actuators, 0].copy(),
+    }
+
+
+def test_off_by_default_and_the_model_stays_nominal():
+    env = LeverMuJoCoEnv()
+    env.reset(seed=0)
+    assert env.dynamics == Dynamics()
+    values = lever_model_values(env)
+    assert values["friction"] == pytest.approx(0.05) and values["kp"] == pytest.approx([50.0] * 4)
+
+
+def test_draws_are_seeded_per_episode_and_within_range():
+    env, other = make(), make()
+    draws = []
+    for seed in range(20):
+        env.reset(seed=seed)
+        other.reset(seed=seed)
+        assert env.dynamics == other.dynamics
+        draws.append(env.dynamics)
+    assert len(set(draws)) == 20
+    for d in draws:
+        assert ON.lever_friction[0] <= d.lever_friction <= ON.lever_friction[1]
+        assert ON.handle_length[0] <= d.handle_length <= ON.handle_length[1]
+        assert d.action_delay in (0, 1)
+    assert {d.action_delay for d in draws} == {0, 1}
+
+
+def test_sampled_values_reach_the_model():
+    env = make()
+    for seed in range(5):
+        env.reset(seed=seed)
+        d, values = env.dynamics, lever_model_values(env)
+        assert values["friction"] == d.lever_friction and values["damping"] == d.lever_damping
+        assert values["mass"] == pytest.approx(0.03 * d.lever_mass_scale)
+        assert values["kp"] == pytest.approx([50.0 * d.actuator_gain_scale] * 4)
+        handle = env.sim.data.geom_xpos[env.sim._handle]
+        pivot_to_handle = np.linalg.norm(handle - env.sim.data.xpos[env.sim._lever_link])
+        assert pivot_to_handle == pytest.approx(d.handle_length, abs=1e-9)
+
+
+def test_a_lever_with_little_friction_falls_where_the_nominal_one_stays():
+    options = {"lever_angle": 1.0, "goal": 0.0}
+    slippery = make(lever_friction=(0.002, 0.002), observation_noise=(0, 0), action_delay_probability=0)
+    nominal = LeverMuJoCoEnv()
+    for env in (slippery, nominal):
+        env.reset(seed=0, options=options)
+        for _ in range(20):
+            obs, *_ = env.step(np.zeros(4))
+        env.final = obs["achieved_goal"][0]
+    assert slippery.final > 1.1
+    assert nominal.final == pytest.approx(1.0, abs=1e-3)
+
+
+def test_softer_servos_lag_more():
+    moved = {}
+    for gain in (0.5, 1.5):
+        env = make(actuator_gain_scale=(gain, gain), action_delay_probability=0, observation_noise=(0, 0))
+        obs, _ = env.reset(seed=0)
+        start = obs["observation"][1]
+        obs, *_ = env.step(np.array([1.0, 0, 0, 1.0]))
+        moved[gain] = obs["observation"][1] - start
+    assert 0 < moved[0.5] < moved[1.5] < 0.1
+
+
+def test_a_delayed_episode_applies_each_action_one_step_late():
+    env = make(action_delay_probability=1.0, observation_noise=(0, 0))
+    obs, _ = env.reset(seed=0)
+    assert env.dynamics.action_delay == 1
+    start = obs["observation"][1]
+    obs, *_ = env.step(np.array([1.0, 0, 0, 1.0]))
+    assert abs(obs["observation"][1] - start) < 0.005  # the first step applied "hold"
+    obs, *_ = env.step(np.zeros(4))
+    assert obs["observation"][1] - start > 0.02  # ...the second the first action
+
+
+def test_observation_noise_is_on_what_the_policy_sees_not_on_the_reward():
+    env = make(observation_noise=(0.01, 0.01), action_delay_probability=0)
+    obs, _ = env.reset(seed=0)
+    state = env.sim.state()
+    difference = obs["observation"][:6] - state.joint_positions
+    assert 0.002 < np.std(difference) < 0.03
+    assert obs["achieved_goal"][0] == pytest.approx(state.lever_angle, abs=1e-6)
+
+
+def test_pybullet_refuses_randomisation_clearly():
+    with pytest.raises(ValueError, match="MuJoCo"):
+        LeverPyBulletEnv(TaskConfig(randomization=ON))
+
+
+def test_bad_ranges_are_refused():
+    with pytest.raises(ValueError, match="lever_friction"):
+        DynamicsRandomization(lever_friction=(0.1, 0.01))
+    with pytest.raises(ValueError, match="action_delay_probability"):
+        DynamicsRandomization(action_delay_probability=1.5)
