@@ -25,6 +25,7 @@ lint: $(STAMP)
 
 assets: $(STAMP)
 	$(BIN)/python -m envs.urdf
+	$(BIN)/python -m envs.mjcf
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py

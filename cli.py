@@ -21,6 +21,11 @@ class Start(StrEnum):
     grasp = "grasp"
 
 
+class Backend(StrEnum):
+    pybullet = "pybullet"
+    mujoco = "mujoco"
+
+
 @app.callback()
 def main() -> None:
     """Run `lever-flow COMMAND --help` for a command's options."""
@@ -33,13 +38,25 @@ def oracle(
     start: Annotated[
         Start, typer.Option(help="Start each episode from home or grasping the lever.")
     ] = Start.home,
-    gui: Annotated[bool, typer.Option(help="Show PyBullet's window.")] = False,
+    backend: Annotated[Backend, typer.Option(help="Simulator to run in.")] = Backend.pybullet,
+    randomize: Annotated[
+        bool, typer.Option(help="Randomise the lever and servo dynamics per episode (MuJoCo only).")
+    ] = False,
+    gui: Annotated[bool, typer.Option(help="Show the simulator's window (needs a display).")] = False,
 ) -> None:
-    """Roll out the scripted oracle in PyBullet and print each episode's final lever-angle error."""
+    """Roll out the scripted oracle and print each episode's final lever-angle error."""
     from envs.oracle import OracleController, rollout
-    from envs.pybullet_sim import LeverPyBulletEnv
+    from envs.randomization import DynamicsRandomization
+    from envs.task import TaskConfig
 
-    env = LeverPyBulletEnv(render_mode="human" if gui else None)
+    if randomize and backend is not Backend.mujoco:
+        raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
+    config = TaskConfig(randomization=DynamicsRandomization(enabled=randomize))
+    if backend is Backend.mujoco:
+        from envs.mujoco_sim import LeverMuJoCoEnv as Env
+    else:
+        from envs.pybullet_sim import LeverPyBulletEnv as Env
+    env = Env(config, render_mode="human" if gui else None)
     controller = OracleController(env.config)
     threshold = env.config.success_threshold
     typer.echo(f"{'episode':>7} {'seed':>5} {'start':>7} {'goal':>7} {'error':>7}  result")

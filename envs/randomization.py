@@ -20,9 +20,9 @@ class DynamicsRandomization:
     lever_friction: Range = (0.03, 0.08)  # N·m of Coulomb friction at the lever axis
     lever_damping: Range = (0.005, 0.03)  # N·m·s/rad
     lever_mass_scale: Range = (0.7, 1.5)  # times the stick's and handle's mass
-    handle_length: Range = (0.09, 0.11)  # m from the axis to the handle's centre
+    handle_length: Range = (0.095, 0.105)  # m from the axis to the handle's centre
     actuator_gain_scale: Range = (0.7, 1.3)  # times the arm servos' stiffness (damping stays critical)
-    observation_noise: Range = (0.0, 0.005)  # std of Gaussian noise added to each observation entry
+    observation_noise: Range = (0.0, 0.003)  # std of Gaussian noise added to each observation entry
     action_delay_probability: float = 0.5  # chance that an episode applies each action one step late
 
     def __post_init__(self):
