@@ -32,3 +32,15 @@ def test_bad_option_is_one_clear_line():
     assert result.returncode != 0
     assert "Traceback" not in result.stderr
     assert "midair" in result.stderr
+
+
+def test_oracle_runs_in_mujoco():
+    result = run("oracle", "--backend", "mujoco", "--episodes", "2")
+    assert result.returncode == 0, result.stderr
+    assert "success rate" in result.stdout
+
+
+def test_randomisation_outside_mujoco_is_refused_in_one_line():
+    result = run("oracle", "--randomize")
+    assert result.returncode == 2
+    assert "needs --backend mujoco" in result.stderr and "Traceback" not in result.stderr
