@@ -42,6 +42,11 @@ class LeverEnv(gym.Env):
         self._state: SimState | None = None
         self._delayed_action: np.ndarray | None = None
 
+    @property
+    def horizon(self) -> int:
+        """Steps per episode (episodes always run this long)."""
+        return self.config.horizon
+
     def compute_reward(self, achieved_goal, desired_goal, info=None):
         """Vectorised sparse reward, as HER needs it."""
         return task.compute_reward(achieved_goal, desired_goal, self.config.success_threshold)

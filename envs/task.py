@@ -59,6 +59,7 @@ class TaskConfig:
     min_start_goal_gap: float = 0.4  # rad: |start - goal| must exceed this
     lever_distance: tuple[float, float] = (0.18, 0.26)  # m from the robot base (ours)
     lever_bearing: tuple[float, float] = (-0.5, 0.5)  # rad about the robot base (ours)
+    grasp_start_probability: float = 0.0  # episodes without a "start" option that start grasping
     randomization: DynamicsRandomization = DynamicsRandomization()  # off unless enabled
 
 
@@ -166,7 +167,10 @@ def sample_episode(rng: np.random.Generator, config: TaskConfig, options: dict |
     unknown = sorted(set(options) - set(RESET_OPTIONS))
     if unknown:
         raise ValueError(f"unknown reset option {unknown[0]!r}; expected one of {', '.join(RESET_OPTIONS)}")
-    start = options.get("start", "home")
+    start = options.get("start")
+    if start is None:  # training starts half of its episodes grasping the lever (SPEC §1)
+        grasp = config.grasp_start_probability > 0 and rng.random() < config.grasp_start_probability
+        start = "grasp" if grasp else "home"
     if start not in START_KINDS:
         raise ValueError(f"reset option start={start!r} is not one of {', '.join(START_KINDS)}")
 

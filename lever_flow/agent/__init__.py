@@ -1,0 +1,1 @@
+"""DDPG + Hindsight Experience Replay on TorchRL: config, normaliser, networks, HER replay, loss, training."""

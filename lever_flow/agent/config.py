@@ -1,0 +1,55 @@
+"""Every default of the agent in one place: SPEC §2 (the paper's table, the HER reference code's defaults)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """DDPG + HER hyperparameters and the training budget."""
+
+    lr_actor: float = 1e-3  # 8e-4 in the fine-tune simulator
+    lr_critic: float = 1e-3
+    gamma: float = 0.98  # discount; targets are clipped to [-1/(1-gamma), 0]
+    action_l2: float = 1.0  # weight of the actor's mean squared action penalty
+    noise_eps: float = 0.2  # std of Gaussian exploration noise on the actor's action
+    random_eps: float = 0.18  # probability of a uniformly random action instead
+    replay_k: int = 4  # HER "future" relabelling: k relabelled per real goal, ratio k/(k+1) = 0.8
+    batch_size: int = 256
+    hidden_sizes: tuple[int, ...] = (256, 256, 256)  # actor 20->256->256->256->4, critic 24->...->1
+    polyak: float = 0.95  # target networks keep this fraction per update
+    buffer_size: int = 1_000_000  # transitions
+    updates_per_cycle: int = 40  # gradient steps after each cycle's episodes
+    episodes_per_cycle: int = 2
+    epochs: int = 50
+    episodes_per_epoch: int = 30  # the paper: 50 x 30 = 1500 training episodes
+    test_episodes: int = 10  # deterministic, per epoch: success_rate
+    grasp_start_probability: float = 0.5  # training episodes that start grasping the lever
+    norm_clip: float = 5.0  # normalised inputs are clipped to +-norm_clip
+    norm_eps: float = 0.01  # floor on the normaliser's std
+    seed: int = 0
+    torch_threads: int = 2
+
+    def __post_init__(self):
+        if self.episodes_per_epoch % self.episodes_per_cycle:
+            raise ValueError(
+                f"episodes_per_epoch={self.episodes_per_epoch} is not a multiple of "
+                f"episodes_per_cycle={self.episodes_per_cycle}"
+            )
+        for name in ("lr_actor", "lr_critic", "batch_size", "epochs", "episodes_per_cycle", "buffer_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+
+    @property
+    def relabel_ratio(self) -> float:
+        return self.replay_k / (self.replay_k + 1)
+
+    @property
+    def cycles_per_epoch(self) -> int:
+        return self.episodes_per_epoch // self.episodes_per_cycle
+
+    @property
+    def target_clip(self) -> tuple[float, float]:
+        """Returns of the sparse -1/0 reward lie in [-1/(1-gamma), 0]."""
+        return -1.0 / (1.0 - self.gamma), 0.0

@@ -1,0 +1,77 @@
+"""Hindsight Experience Replay over TorchRL's storage: whole episodes in, relabelled transitions out.
+
+TorchRL's own ``HERReplayBuffer`` is not used: in torchrl 0.15 it crashes once its storage wraps, its
+default ``achieved_goal_key`` relabels with goals from t..T-1 instead of t+1..T, and with several envs or
+fixed-size batches it mixes goals across episodes. Storing each episode as one item of a
+``LazyTensorStorage`` (written round-robin by a ``ReplayBuffer``) and relabelling at sampling time keeps
+every goal inside its own episode, strictly after its transition (tests/test_her.py checks all of this).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (achieved, desired) -> reward [..., 1]
+NEXT_ACHIEVED = ("next", "achieved_goal")
+
+
+def relabel(
+    episodes: TensorDictBase,
+    episode_index: torch.Tensor,
+    time_index: torch.Tensor,
+    reward_fn: RewardFn,
+    relabel_ratio: float,
+    generator: torch.Generator | None = None,
+) -> TensorDictBase:
+    """Transitions (episode_index, time_index) of ``episodes`` [N, T], a ``relabel_ratio`` share of them
+    with the goal replaced by an achieved goal of the same episode at a state after the transition
+    ("future": states t+1..T, i.e. the next achieved goals of transitions t..T-1); rewards recomputed."""
+    horizon = episodes.shape[1]
+    batch = episodes[episode_index, time_index]
+    size = episode_index.shape[0]
+    future = time_index + (torch.rand(size, generator=generator) * (horizon - time_index)).long()
+    hindsight = episodes.get(NEXT_ACHIEVED)[episode_index, future]
+    chosen = (torch.rand(size, generator=generator) < relabel_ratio).unsqueeze(-1)
+    goal = torch.where(chosen, hindsight, batch.get("desired_goal"))
+    batch.set("desired_goal", goal)
+    batch.set(("next", "desired_goal"), goal)
+    batch.set(("next", "reward"), reward_fn(batch.get(NEXT_ACHIEVED), goal))
+    return batch
+
+
+class HindsightReplayBuffer:
+    """Episodes of a fixed horizon in a TorchRL ``ReplayBuffer``; ``sample`` draws relabelled transitions."""
+
+    def __init__(
+        self,
+        max_transitions: int,
+        horizon: int,
+        reward_fn: RewardFn,
+        relabel_ratio: float = 0.8,
+        generator: torch.Generator | None = None,
+    ):
+        self.horizon, self.reward_fn, self.relabel_ratio = horizon, reward_fn, relabel_ratio
+        self.generator = generator
+        self.buffer = ReplayBuffer(storage=LazyTensorStorage(max(1, max_transitions // horizon)))
+
+    def __len__(self) -> int:
+        """Episodes stored."""
+        return len(self.buffer)
+
+    def extend(self, episodes: TensorDictBase) -> None:
+        """Add whole episodes, shaped [episodes, horizon]."""
+        if episodes.ndim != 2 or episodes.shape[1] != self.horizon:
+            raise ValueError(f"expected episodes shaped [n, {self.horizon}], got {list(episodes.shape)}")
+        self.buffer.extend(episodes)
+
+    def sample(self, batch_size: int) -> TensorDictBase:
+        if len(self) == 0:
+            raise RuntimeError("the replay buffer is empty")
+        episodes = self.buffer.storage[: len(self)]  # a view [N, T] of the stored episodes
+        episode_index = torch.randint(len(self), (batch_size,), generator=self.generator)
+        time_index = torch.randint(self.horizon, (batch_size,), generator=self.generator)
+        return relabel(episodes, episode_index, time_index, self.reward_fn, self.relabel_ratio, self.generator)

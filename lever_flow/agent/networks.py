@@ -1,0 +1,67 @@
+"""Actor, critic and the policy artefact. Networks read the goal as its own input, so relabelled goals
+reach them; the actor and critic work on normalised inputs, the policy artefact normalises itself."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from lever_flow.agent.normalizer import Normalizer
+
+
+def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
+    layers, width = [], inputs
+    for size in hidden:
+        layers += [nn.Linear(width, size), nn.ReLU()]
+        width = size
+    layers.append(nn.Linear(width, outputs))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """(normalised observation, normalised goal) -> action in [-1, 1]."""
+
+    def __init__(self, observation_size: int, goal_size: int, action_size: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp(observation_size + goal_size, action_size, hidden)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(torch.cat([observation, goal], -1)))
+
+
+class Critic(nn.Module):
+    """(normalised observation, normalised goal, action) -> Q."""
+
+    def __init__(self, observation_size: int, goal_size: int, action_size: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp(observation_size + goal_size + action_size, 1, hidden)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([observation, goal, action], -1))
+
+
+class GoalPolicy(nn.Module):
+    """Raw observation and goal -> action: the normalisers and the actor, as used to act."""
+
+    def __init__(self, observation_normalizer: Normalizer, goal_normalizer: Normalizer, actor: Actor):
+        super().__init__()
+        self.observation_normalizer, self.goal_normalizer, self.actor = (
+            observation_normalizer,
+            goal_normalizer,
+            actor,
+        )
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.observation_normalizer(observation), self.goal_normalizer(goal))
+
+
+class StatePolicy(nn.Module):
+    """The policy artefact: the 20-dim state (SPEC §1 order: 19 observation entries, then the goal) -> the
+    4-dim action. Plain ``torch.nn.Module``, exportable with ``torch.export``, explainable by SHAP."""
+
+    def __init__(self, policy: GoalPolicy, observation_size: int):
+        super().__init__()
+        self.policy, self.observation_size = policy, observation_size
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.policy(state[..., : self.observation_size], state[..., self.observation_size :])

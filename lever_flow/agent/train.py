@@ -1,0 +1,314 @@
+"""DDPG + HER training, top to bottom: epochs of cycles (collect episodes, then gradient updates), then
+deterministic test episodes. Library pieces are TorchRL's: ``Collector``, storage, ``DDPGLoss`` (extended in
+``loss.py``), ``SoftUpdate`` and the exploration modules; the loop is ours, in the style of CleanRL."""
+
+from __future__ import annotations
+
+import logging
+import random
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.envs import GymWrapper
+from torchrl.objectives import SoftUpdate
+from tqdm import tqdm
+
+from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.exploration import HERExploration
+from lever_flow.agent.her import HindsightReplayBuffer, relabel
+from lever_flow.agent.loss import HERDDPGLoss
+from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
+from lever_flow.agent.normalizer import Normalizer
+
+logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+EnvFactory = Callable[[], gym.Env]
+TEST_SEED_OFFSET = 1_000_000  # test episodes use seeds no training episode uses
+
+
+@dataclass
+class EpochMetrics:
+    """What one epoch measured; names as they are logged."""
+
+    epoch: int
+    success_rate: float  # of the deterministic test episodes
+    critic_loss: float
+    actor_loss: float
+    q_mean: float
+    env_steps: int  # training env steps so far
+    updates: int  # gradient updates so far
+    env_steps_per_s: float  # during this epoch's collection
+    updates_per_s: float  # during this epoch's updates
+    seconds: float  # wall time of the epoch
+
+
+@dataclass
+class TrainResult:
+    agent: Agent
+    history: list[EpochMetrics] = field(default_factory=list)
+
+    @property
+    def success_rate(self) -> float:
+        return self.history[-1].success_rate if self.history else 0.0
+
+
+def reward_fn_of(env: gym.Env) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The env's own vectorised ``compute_reward``, on tensors, shaped [..., 1] for TorchRL."""
+
+    def reward(achieved: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+        values = env.unwrapped.compute_reward(achieved.numpy(), desired.numpy(), None)
+        return torch.as_tensor(values, dtype=torch.float32).unsqueeze(-1)
+
+    return reward
+
+
+class Agent:
+    """Networks, normalisers, loss, optimisers, replay and counters: everything training needs to resume."""
+
+    def __init__(self, config: AgentConfig, observation_size: int, goal_size: int, action_size: int, horizon: int):
+        self.config, self.horizon = config, horizon
+        self.observation_size, self.goal_size, self.action_size = observation_size, goal_size, action_size
+        self.observation_normalizer = Normalizer(observation_size, config.norm_clip, config.norm_eps)
+        self.goal_normalizer = Normalizer(goal_size, config.norm_clip, config.norm_eps)
+        self.actor = Actor(observation_size, goal_size, action_size, config.hidden_sizes)
+        self.critic = Critic(observation_size, goal_size, action_size, config.hidden_sizes)
+        self.loss = HERDDPGLoss(
+            TensorDictModule(self.actor, in_keys=["observation", "desired_goal"], out_keys=["action"]),
+            TensorDictModule(
+                self.critic, in_keys=["observation", "desired_goal", "action"], out_keys=["state_action_value"]
+            ),
+            gamma=config.gamma,
+            action_l2=config.action_l2,
+            target_clip=config.target_clip,
+        )
+        self.target_updater = SoftUpdate(self.loss, eps=config.polyak)
+        self.actor_optimizer = torch.optim.Adam(self.loss.actor_network_params.values(True, True), config.lr_actor)
+        self.critic_optimizer = torch.optim.Adam(self.loss.value_network_params.values(True, True), config.lr_critic)
+        self.replay_generator = torch.Generator().manual_seed(config.seed)
+        self.replay: HindsightReplayBuffer | None = None
+        self.epoch = self.env_steps = self.updates = self.episodes = 0
+
+    @property
+    def policy(self) -> GoalPolicy:
+        """Raw (observation, goal) -> action, deterministic; shares its weights with training."""
+        return GoalPolicy(self.observation_normalizer, self.goal_normalizer, self.loss.actor_network.module)
+
+    def state_policy(self) -> StatePolicy:
+        """The policy artefact: 20-dim state -> 4-dim action, an independent copy."""
+        import copy
+
+        return StatePolicy(copy.deepcopy(self.policy), self.observation_size).eval()
+
+    def normalize(self, batch: TensorDictBase) -> TensorDictBase:
+        for prefix in ((), ("next",)):
+            batch.set((*prefix, "observation"), self.observation_normalizer(batch.get((*prefix, "observation"))))
+            batch.set((*prefix, "desired_goal"), self.goal_normalizer(batch.get((*prefix, "desired_goal"))))
+        return batch
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One gradient step of critic and actor on a (raw) replay batch."""
+        losses = self.loss(self.normalize(batch))
+        self.critic_optimizer.zero_grad()
+        self.actor_optimizer.zero_grad()
+        (losses["loss_value"] + losses["loss_actor"]).backward()  # disjoint parameters: one backward
+        self.critic_optimizer.step()
+        self.actor_optimizer.step()
+        self.updates += 1
+        return {key: float(value.detach()) for key, value in losses.items()}
+
+    # --- checkpoints -------------------------------------------------------------------------------
+
+    def state_dict(self, include_replay: bool = False) -> dict:
+        state = {
+            "config": asdict(self.config),
+            "sizes": (self.observation_size, self.goal_size, self.action_size, self.horizon),
+            "loss": self.loss.state_dict(),  # actor, critic and their targets
+            "observation_normalizer": self.observation_normalizer.state_dict(),
+            "goal_normalizer": self.goal_normalizer.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "counters": {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
+                         "episodes": self.episodes},
+            "rng": {"torch": torch.get_rng_state(), "replay": self.replay_generator.get_state(),
+                    "numpy": np.random.get_state(), "python": random.getstate()},
+        }
+        if include_replay and self.replay is not None:
+            state["replay"] = self.replay.buffer.storage[: len(self.replay)].clone()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.observation_normalizer.load_state_dict(state["observation_normalizer"])
+        self.goal_normalizer.load_state_dict(state["goal_normalizer"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        for name, value in state["counters"].items():
+            setattr(self, name, value)
+        torch.set_rng_state(state["rng"]["torch"])
+        self.replay_generator.set_state(state["rng"]["replay"])
+        np.random.set_state(state["rng"]["numpy"])
+        random.setstate(state["rng"]["python"])
+        self._stored_replay = state.get("replay")
+
+    def save(self, path: str | Path, include_replay: bool = False) -> None:
+        torch.save(self.state_dict(include_replay), path)
+
+    @classmethod
+    def load(cls, path: str | Path, config: AgentConfig | None = None) -> Agent:
+        state = torch.load(path, weights_only=False)
+        agent = cls(config or AgentConfig(**{**state["config"], "hidden_sizes": tuple(state["config"]["hidden_sizes"])}),
+                    *state["sizes"])
+        agent.load_state_dict(state)
+        return agent
+
+
+# --- factories ---------------------------------------------------------------------------------------
+
+
+def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
+    spaces = env.observation_space
+    return Agent(
+        config,
+        spaces["observation"].shape[0],
+        spaces["desired_goal"].shape[0],
+        env.action_space.shape[0],
+        env.unwrapped.horizon,
+    )
+
+
+def make_collector(env: gym.Env, agent: Agent) -> Collector:
+    """TorchRL's collector over the env, acting with the paper's exploration: the actor's action plus
+    N(0, noise_eps) (clipped to the action box), replaced by a uniform random action with random_eps."""
+    exploring = TensorDictSequential(
+        TensorDictModule(agent.policy, in_keys=["observation", "desired_goal"], out_keys=["action"]),
+        HERExploration(agent.config.noise_eps, agent.config.random_eps),
+    )
+    return Collector(
+        GymWrapper(env),
+        exploring,
+        frames_per_batch=agent.config.episodes_per_cycle * agent.horizon,
+        total_frames=-1,
+        reset_at_each_iter=True,  # every batch is whole episodes, starting at a reset
+        auto_register_policy_transforms=False,
+    )
+
+
+def make_replay(agent: Agent, env: gym.Env) -> HindsightReplayBuffer:
+    return HindsightReplayBuffer(
+        agent.config.buffer_size, agent.horizon, reward_fn_of(env), agent.config.relabel_ratio, agent.replay_generator
+    )
+
+
+def as_episodes(batch: TensorDictBase, horizon: int) -> TensorDictBase:
+    """A collector batch ([frames] or [envs, frames]) as whole episodes [n, horizon]; checks it is."""
+    episodes = batch.reshape(-1, horizon)
+    truncated = episodes.get(("next", "done"))[..., 0]
+    if not bool(truncated[:, -1].all()) or bool(truncated[:, :-1].any()):
+        raise RuntimeError("collector batch is not made of whole episodes")
+    return episodes.exclude("collector")
+
+
+def evaluate(policy: GoalPolicy, env: gym.Env, seeds: list[int]) -> float:
+    """Success rate of the deterministic policy over one episode per seed."""
+    successes = 0
+    with torch.no_grad():
+        for seed in seeds:
+            obs, info = env.reset(seed=seed)
+            done = False
+            while not done:
+                action = policy(torch.as_tensor(obs["observation"]), torch.as_tensor(obs["desired_goal"]))
+                obs, _, terminated, truncated, info = env.step(action.numpy())
+                done = terminated or truncated
+            successes += bool(info["is_success"])
+    return successes / len(seeds)
+
+
+# --- the loop ----------------------------------------------------------------------------------------
+
+
+def train(
+    make_env: EnvFactory,
+    config: AgentConfig = AgentConfig(),
+    *,
+    agent: Agent | None = None,
+    on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train (or, given ``agent``, resume or fine-tune) for ``config.epochs`` epochs."""
+    torch.set_num_threads(config.torch_threads)
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    env, test_env = make_env(), make_env()
+    agent = agent or make_agent(env, config)
+    if agent.replay is None:
+        agent.replay = make_replay(agent, env)
+        stored = getattr(agent, "_stored_replay", None)
+        if stored is not None:
+            agent.replay.extend(stored)
+    collector = make_collector(env, agent)
+    batches = iter(collector)
+    reward_fn = reward_fn_of(env)
+    result = TrainResult(agent)
+    bar = tqdm(total=config.epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
+
+    for _ in range(config.epochs):
+        epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
+        losses = []
+        for _ in range(config.cycles_per_epoch):
+            # 1. collect whole episodes with exploration; each cycle is seeded by the episode count
+            t = time.perf_counter()
+            collector.set_seed(config.seed + agent.episodes)
+            episodes = as_episodes(next(batches), agent.horizon)
+            agent.replay.extend(episodes)
+            agent.episodes += episodes.shape[0]
+            agent.env_steps += episodes.numel()
+            # 2. normaliser statistics from the new episodes, relabelled as training will see them
+            n, horizon = episodes.shape
+            fresh = relabel(episodes, torch.arange(n).repeat_interleave(horizon), torch.arange(horizon).repeat(n),
+                            reward_fn, config.relabel_ratio, agent.replay_generator)
+            agent.observation_normalizer.update(fresh.get("observation"))
+            agent.goal_normalizer.update(fresh.get("desired_goal"))
+            collect_time += time.perf_counter() - t
+            # 3. gradient updates on relabelled batches, then the targets follow
+            t = time.perf_counter()
+            for _ in range(config.updates_per_cycle):
+                losses.append(agent.update(agent.replay.sample(config.batch_size)))
+            agent.target_updater.step()
+            update_time += time.perf_counter() - t
+            bar.update()
+        # 4. deterministic test episodes on held-out seeds
+        agent.epoch += 1
+        seeds = [TEST_SEED_OFFSET + config.seed * 10_000 + agent.epoch * config.test_episodes + i
+                 for i in range(config.test_episodes)]
+        success = evaluate(agent.policy, test_env, seeds)
+        metrics = EpochMetrics(
+            epoch=agent.epoch,
+            success_rate=success,
+            critic_loss=float(np.mean([x["loss_value"] for x in losses])),
+            actor_loss=float(np.mean([x["loss_actor"] for x in losses])),
+            q_mean=float(np.mean([x["q_mean"] for x in losses])),
+            env_steps=agent.env_steps,
+            updates=agent.updates,
+            env_steps_per_s=config.cycles_per_epoch * config.episodes_per_cycle * agent.horizon / max(collect_time, 1e-9),
+            updates_per_s=config.cycles_per_epoch * config.updates_per_cycle / max(update_time, 1e-9),
+            seconds=time.perf_counter() - epoch_start,
+        )
+        result.history.append(metrics)
+        bar.set_postfix(epoch=agent.epoch, success=f"{success:.2f}", steps_per_s=f"{metrics.env_steps_per_s:.0f}")
+        if on_epoch is not None:
+            on_epoch(metrics, agent)
+
+    bar.close()
+    collector.shutdown()
+    env.close()
+    test_env.close()
+    return result
