@@ -11,6 +11,7 @@ class PointGoalEnv(gym.Env):
     horizon = 20
     step_size = 0.2
     threshold = 0.1
+    extent = 0.5  # points and goals start in [-extent, extent]^2: a few full steps apart at most
 
     def __init__(self):
         box = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -23,8 +24,8 @@ class PointGoalEnv(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        self.point = self.np_random.uniform(-1, 1, 2).astype(np.float32)
-        self.goal = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        self.point = self.np_random.uniform(-self.extent, self.extent, 2).astype(np.float32)
+        self.goal = self.np_random.uniform(-self.extent, self.extent, 2).astype(np.float32)
         self.steps = 0
         return self._obs(), self._info()
 
@@ -36,7 +37,11 @@ class PointGoalEnv(gym.Env):
         return obs, reward, False, self.steps >= self.horizon, self._info()
 
     def _obs(self):
-        return {"observation": self.point.copy(), "achieved_goal": self.point.copy(), "desired_goal": self.goal.copy()}
+        return {
+            "observation": self.point.copy(),
+            "achieved_goal": self.point.copy(),
+            "desired_goal": self.goal.copy(),
+        }
 
     def _info(self):
         return {"is_success": bool(np.linalg.norm(self.point - self.goal) < self.threshold)}

@@ -74,4 +74,6 @@ class HindsightReplayBuffer:
         episodes = self.buffer.storage[: len(self)]  # a view [N, T] of the stored episodes
         episode_index = torch.randint(len(self), (batch_size,), generator=self.generator)
         time_index = torch.randint(self.horizon, (batch_size,), generator=self.generator)
-        return relabel(episodes, episode_index, time_index, self.reward_fn, self.relabel_ratio, self.generator)
+        return relabel(
+            episodes, episode_index, time_index, self.reward_fn, self.relabel_ratio, self.generator
+        )

@@ -73,7 +73,9 @@ def reward_fn_of(env: gym.Env) -> Callable[[torch.Tensor, torch.Tensor], torch.T
 class Agent:
     """Networks, normalisers, loss, optimisers, replay and counters: everything training needs to resume."""
 
-    def __init__(self, config: AgentConfig, observation_size: int, goal_size: int, action_size: int, horizon: int):
+    def __init__(
+        self, config: AgentConfig, observation_size: int, goal_size: int, action_size: int, horizon: int
+    ):
         self.config, self.horizon = config, horizon
         self.observation_size, self.goal_size, self.action_size = observation_size, goal_size, action_size
         self.observation_normalizer = Normalizer(observation_size, config.norm_clip, config.norm_eps)
@@ -83,15 +85,21 @@ class Agent:
         self.loss = HERDDPGLoss(
             TensorDictModule(self.actor, in_keys=["observation", "desired_goal"], out_keys=["action"]),
             TensorDictModule(
-                self.critic, in_keys=["observation", "desired_goal", "action"], out_keys=["state_action_value"]
+                self.critic,
+                in_keys=["observation", "desired_goal", "action"],
+                out_keys=["state_action_value"],
             ),
             gamma=config.gamma,
             action_l2=config.action_l2,
             target_clip=config.target_clip,
         )
         self.target_updater = SoftUpdate(self.loss, eps=config.polyak)
-        self.actor_optimizer = torch.optim.Adam(self.loss.actor_network_params.values(True, True), config.lr_actor)
-        self.critic_optimizer = torch.optim.Adam(self.loss.value_network_params.values(True, True), config.lr_critic)
+        self.actor_optimizer = torch.optim.Adam(
+            self.loss.actor_network_params.values(True, True), config.lr_actor
+        )
+        self.critic_optimizer = torch.optim.Adam(
+            self.loss.value_network_params.values(True, True), config.lr_critic
+        )
         self.replay_generator = torch.Generator().manual_seed(config.seed)
         self.replay: HindsightReplayBuffer | None = None
         self.epoch = self.env_steps = self.updates = self.episodes = 0
@@ -109,7 +117,9 @@ class Agent:
 
     def normalize(self, batch: TensorDictBase) -> TensorDictBase:
         for prefix in ((), ("next",)):
-            batch.set((*prefix, "observation"), self.observation_normalizer(batch.get((*prefix, "observation"))))
+            batch.set(
+                (*prefix, "observation"), self.observation_normalizer(batch.get((*prefix, "observation")))
+            )
             batch.set((*prefix, "desired_goal"), self.goal_normalizer(batch.get((*prefix, "desired_goal"))))
         return batch
 
@@ -135,10 +145,18 @@ class Agent:
             "goal_normalizer": self.goal_normalizer.state_dict(),
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
-            "counters": {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
-                         "episodes": self.episodes},
-            "rng": {"torch": torch.get_rng_state(), "replay": self.replay_generator.get_state(),
-                    "numpy": np.random.get_state(), "python": random.getstate()},
+            "counters": {
+                "epoch": self.epoch,
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "episodes": self.episodes,
+            },
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "replay": self.replay_generator.get_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+            },
         }
         if include_replay and self.replay is not None:
             state["replay"] = self.replay.buffer.storage[: len(self.replay)].clone()
@@ -164,8 +182,11 @@ class Agent:
     @classmethod
     def load(cls, path: str | Path, config: AgentConfig | None = None) -> Agent:
         state = torch.load(path, weights_only=False)
-        agent = cls(config or AgentConfig(**{**state["config"], "hidden_sizes": tuple(state["config"]["hidden_sizes"])}),
-                    *state["sizes"])
+        agent = cls(
+            config
+            or AgentConfig(**{**state["config"], "hidden_sizes": tuple(state["config"]["hidden_sizes"])}),
+            *state["sizes"],
+        )
         agent.load_state_dict(state)
         return agent
 
@@ -203,7 +224,11 @@ def make_collector(env: gym.Env, agent: Agent) -> Collector:
 
 def make_replay(agent: Agent, env: gym.Env) -> HindsightReplayBuffer:
     return HindsightReplayBuffer(
-        agent.config.buffer_size, agent.horizon, reward_fn_of(env), agent.config.relabel_ratio, agent.replay_generator
+        agent.config.buffer_size,
+        agent.horizon,
+        reward_fn_of(env),
+        agent.config.relabel_ratio,
+        agent.replay_generator,
     )
 
 
@@ -242,20 +267,24 @@ def train(
     on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train (or, given ``agent``, resume or fine-tune) for ``config.epochs`` epochs."""
+    """Train for ``config.epochs`` epochs: from scratch, or on from ``agent`` (a loaded checkpoint resumes
+    exactly: its counters seed the episodes and its RNG states continue)."""
     torch.set_num_threads(config.torch_threads)
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    random.seed(config.seed)
     env, test_env = make_env(), make_env()
-    agent = agent or make_agent(env, config)
+    if agent is None:
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed)
+        random.seed(config.seed)
+        agent = make_agent(env, config)
     if agent.replay is None:
         agent.replay = make_replay(agent, env)
         stored = getattr(agent, "_stored_replay", None)
         if stored is not None:
             agent.replay.extend(stored)
+    rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
     collector = make_collector(env, agent)
     batches = iter(collector)
+    torch.set_rng_state(rng)
     reward_fn = reward_fn_of(env)
     result = TrainResult(agent)
     bar = tqdm(total=config.epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
@@ -273,8 +302,14 @@ def train(
             agent.env_steps += episodes.numel()
             # 2. normaliser statistics from the new episodes, relabelled as training will see them
             n, horizon = episodes.shape
-            fresh = relabel(episodes, torch.arange(n).repeat_interleave(horizon), torch.arange(horizon).repeat(n),
-                            reward_fn, config.relabel_ratio, agent.replay_generator)
+            fresh = relabel(
+                episodes,
+                torch.arange(n).repeat_interleave(horizon),
+                torch.arange(horizon).repeat(n),
+                reward_fn,
+                config.relabel_ratio,
+                agent.replay_generator,
+            )
             agent.observation_normalizer.update(fresh.get("observation"))
             agent.goal_normalizer.update(fresh.get("desired_goal"))
             collect_time += time.perf_counter() - t
@@ -287,8 +322,10 @@ def train(
             bar.update()
         # 4. deterministic test episodes on held-out seeds
         agent.epoch += 1
-        seeds = [TEST_SEED_OFFSET + config.seed * 10_000 + agent.epoch * config.test_episodes + i
-                 for i in range(config.test_episodes)]
+        seeds = [
+            TEST_SEED_OFFSET + config.seed * 10_000 + agent.epoch * config.test_episodes + i
+            for i in range(config.test_episodes)
+        ]
         success = evaluate(agent.policy, test_env, seeds)
         metrics = EpochMetrics(
             epoch=agent.epoch,
@@ -298,12 +335,17 @@ def train(
             q_mean=float(np.mean([x["q_mean"] for x in losses])),
             env_steps=agent.env_steps,
             updates=agent.updates,
-            env_steps_per_s=config.cycles_per_epoch * config.episodes_per_cycle * agent.horizon / max(collect_time, 1e-9),
+            env_steps_per_s=config.cycles_per_epoch
+            * config.episodes_per_cycle
+            * agent.horizon
+            / max(collect_time, 1e-9),
             updates_per_s=config.cycles_per_epoch * config.updates_per_cycle / max(update_time, 1e-9),
             seconds=time.perf_counter() - epoch_start,
         )
         result.history.append(metrics)
-        bar.set_postfix(epoch=agent.epoch, success=f"{success:.2f}", steps_per_s=f"{metrics.env_steps_per_s:.0f}")
+        bar.set_postfix(
+            epoch=agent.epoch, success=f"{success:.2f}", steps_per_s=f"{metrics.env_steps_per_s:.0f}"
+        )
         if on_epoch is not None:
             on_epoch(metrics, agent)
 

@@ -1,0 +1,158 @@
+"""DDPG + HER in PyBullet on the paper's budget (50 epochs x 30 episodes), against its floor.
+
+    python benchmarks/train_pybullet.py [--seeds 3] [--epochs 50] [--eval-episodes 100]
+
+For each seed: success rate per epoch (10 deterministic test episodes), wall time, env steps/s and
+updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training).
+In the same run it measures the floor: a bare PyTorch update of the same networks on a batch of the same
+size (no TorchRL, no replay), and the bare physics of the same number of env steps (``sim.step``). Targets
+(issue #4): median held-out success >= 0.95, the budget in <= 10 minutes, wall time <= 1.15 x the floor.
+Prints a table and a final JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import functools
+import json
+import time
+
+import numpy as np
+import torch
+
+from envs.pybullet_sim import LeverPyBulletEnv
+from envs.task import TaskConfig
+from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.networks import Actor, Critic
+from lever_flow.agent.train import evaluate, train
+
+HELD_OUT_SEED = 5_000_000  # held-out evaluation seeds: used by no training or test episode
+
+
+def bare_update_seconds(config: AgentConfig, repeats: int = 100) -> float:
+    """One critic and actor update of the same networks and batch size in plain PyTorch."""
+    torch.set_num_threads(config.torch_threads)
+    actor, critic = Actor(19, 1, 4, config.hidden_sizes), Critic(19, 1, 4, config.hidden_sizes)
+    actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
+    actor_opt = torch.optim.Adam(actor.parameters(), config.lr_actor)
+    critic_opt = torch.optim.Adam(critic.parameters(), config.lr_critic)
+    b = config.batch_size
+    obs, goal, action, reward, next_obs = (
+        torch.randn(b, 19),
+        torch.randn(b, 1),
+        torch.rand(b, 4) * 2 - 1,
+        -torch.rand(b, 1),
+        torch.randn(b, 19),
+    )
+
+    def update():
+        with torch.no_grad():
+            target = reward + config.gamma * critic_target(next_obs, goal, actor_target(next_obs, goal))
+            target = target.clamp(*config.target_clip)
+        critic_loss = (critic(obs, goal, action) - target).square().mean()
+        pi = actor(obs, goal)
+        actor_loss = -critic(obs, goal, pi).mean() + config.action_l2 * pi.square().mean()
+        critic_opt.zero_grad()
+        actor_opt.zero_grad()
+        (critic_loss + actor_loss).backward()
+        critic_opt.step()
+        actor_opt.step()
+
+    for _ in range(10):
+        update()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        update()
+    return (time.perf_counter() - start) / repeats
+
+
+def bare_physics_seconds(steps: int = 2000) -> float:
+    """One env step's physics (servo targets and substeps), no task logic."""
+    env = LeverPyBulletEnv()
+    env.reset(seed=0, options={"start": "grasp"})
+    rng = np.random.default_rng(0)
+    sim = env.sim
+    targets = [env.sim.state().joint_positions[:4] + 0.1 * rng.uniform(-1, 1, 4) for _ in range(steps)]
+    start = time.perf_counter()
+    for i, target in enumerate(targets):
+        if i % 100 == 0:
+            env.reset(seed=i, options={"start": "grasp" if i % 200 else "home"})
+        sim.step(target, 0.019 if i % 50 < 25 else -0.01)
+    elapsed = time.perf_counter() - start
+    env.close()
+    return elapsed / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--epochs", type=int, default=AgentConfig.epochs)
+    parser.add_argument("--eval-episodes", type=int, default=100)
+    args = parser.parse_args()
+
+    runs = []
+    for seed in range(args.seeds):
+        config = AgentConfig(seed=seed, epochs=args.epochs)
+        task = TaskConfig(grasp_start_probability=config.grasp_start_probability)
+        make_env = functools.partial(LeverPyBulletEnv, task)
+        start = time.perf_counter()
+        result = train(make_env, config, progress=True)
+        wall = time.perf_counter() - start
+        env = make_env()
+        seeds = [HELD_OUT_SEED + 1000 * seed + i for i in range(args.eval_episodes)]
+        held_out = evaluate(result.agent.policy, env, seeds)
+        env.close()
+        history = result.history
+        runs.append(
+            {
+                "seed": seed,
+                "success_per_epoch": [m.success_rate for m in history],
+                "held_out_success": held_out,
+                "wall_s": round(wall, 1),
+                "env_steps": result.agent.env_steps,
+                "updates": result.agent.updates,
+                "env_steps_per_s": round(float(np.mean([m.env_steps_per_s for m in history])), 1),
+                "updates_per_s": round(float(np.mean([m.updates_per_s for m in history])), 1),
+                "q_mean_final": round(history[-1].q_mean, 3),
+            }
+        )
+        print(f"seed {seed}: held-out success {held_out:.2f}, {wall:.0f} s", flush=True)
+
+    config = AgentConfig(epochs=args.epochs)
+    update_s, physics_s = bare_update_seconds(config), bare_physics_seconds()
+    eval_steps = args.epochs * config.test_episodes * 100
+    floor = runs[0]["updates"] * update_s + (runs[0]["env_steps"] + eval_steps) * physics_s
+    median_wall = float(np.median([r["wall_s"] for r in runs]))
+
+    print(
+        f"\n{'seed':>4} {'held-out':>9} {'wall s':>7} {'steps/s':>8} {'updates/s':>9}  success per epoch (every 5th)"
+    )
+    for r in runs:
+        curve = " ".join(f"{s:.1f}" for s in r["success_per_epoch"][4::5])
+        print(
+            f"{r['seed']:>4} {r['held_out_success']:>9.2f} {r['wall_s']:>7.0f} {r['env_steps_per_s']:>8.0f} "
+            f"{r['updates_per_s']:>9.1f}  {curve}"
+        )
+    print(
+        f"floor: bare update {update_s * 1000:.1f} ms x {runs[0]['updates']} + bare physics "
+        f"{physics_s * 1000:.2f} ms x {runs[0]['env_steps'] + eval_steps} steps = {floor:.0f} s; "
+        f"median wall {median_wall:.0f} s = {median_wall / floor:.2f} x floor"
+    )
+    summary = {
+        "benchmark": "train_pybullet",
+        "epochs": args.epochs,
+        "median_held_out_success": float(np.median([r["held_out_success"] for r in runs])),
+        "median_wall_s": median_wall,
+        "floor_s": round(floor, 1),
+        "wall_over_floor": round(median_wall / floor, 3),
+        "bare_update_ms": round(update_s * 1000, 2),
+        "bare_physics_ms_per_step": round(physics_s * 1000, 3),
+        "targets": {"median_held_out_success": 0.95, "wall_s": 600, "wall_over_floor": 1.15},
+        "runs": runs,
+    }
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

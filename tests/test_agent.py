@@ -1,0 +1,187 @@
+"""The DDPG + HER agent: its pieces behave as the paper's, it learns a tiny goal env in seconds, its
+policy artefact exports, and a checkpoint resumes training exactly."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from point_env import PointGoalEnv
+from tensordict import TensorDict
+
+from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.exploration import HERExploration
+from lever_flow.agent.normalizer import Normalizer
+from lever_flow.agent.train import Agent, make_agent, train
+
+TINY = AgentConfig(
+    hidden_sizes=(64, 64),
+    batch_size=128,
+    epochs=12,
+    episodes_per_epoch=10,
+    updates_per_cycle=20,
+    test_episodes=20,
+    torch_threads=1,
+)
+
+
+def test_defaults_are_the_papers():
+    c = AgentConfig()
+    assert (c.lr_actor, c.lr_critic, c.gamma, c.action_l2, c.noise_eps, c.random_eps) == (
+        1e-3,
+        1e-3,
+        0.98,
+        1.0,
+        0.2,
+        0.18,
+    )
+    assert (c.replay_k, c.relabel_ratio, c.batch_size, c.hidden_sizes) == (4, 0.8, 256, (256, 256, 256))
+    assert (c.polyak, c.buffer_size, c.updates_per_cycle, c.episodes_per_cycle) == (0.95, 1_000_000, 40, 2)
+    assert (c.epochs, c.episodes_per_epoch, c.test_episodes, c.norm_clip) == (50, 30, 10, 5.0)
+    assert c.target_clip == pytest.approx((-50.0, 0.0))
+    with pytest.raises(ValueError, match="episodes_per_epoch=31"):
+        AgentConfig(episodes_per_epoch=31)
+
+
+def test_networks_have_the_papers_shapes_and_read_the_goal_separately():
+    agent = make_agent(_lever_like_env(), AgentConfig())
+    actor = [m for m in agent.actor.net if isinstance(m, torch.nn.Linear)]
+    critic = [m for m in agent.critic.net if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in actor] == [(20, 256), (256, 256), (256, 256), (256, 4)]
+    assert [(m.in_features, m.out_features) for m in critic] == [(24, 256), (256, 256), (256, 256), (256, 1)]
+    observation = torch.zeros(1, 19)
+    a = agent.policy(observation, torch.tensor([[0.5]]))
+    b = agent.policy(observation, torch.tensor([[-0.5]]))
+    assert not torch.allclose(a, b), "the goal input changes the action"
+
+
+def _lever_like_env():
+    from envs.pybullet_sim import LeverPyBulletEnv
+
+    return LeverPyBulletEnv()
+
+
+def test_normalizer_tracks_mean_and_std_and_clips():
+    norm = Normalizer(2, clip=5.0, eps=0.01)
+    data = torch.randn(10_000, 2) * torch.tensor([2.0, 0.001]) + torch.tensor([3.0, -1.0])
+    norm.update(data[:5000])
+    norm.update(data[5000:])
+    assert norm.mean.tolist() == pytest.approx([3.0, -1.0], abs=0.1)
+    assert norm.std[0].item() == pytest.approx(2.0, rel=0.05)
+    assert norm.std[1].item() == pytest.approx(0.01)  # the floor
+    assert norm(torch.tensor([[1000.0, -1.0]]))[0].tolist() == pytest.approx([5.0, 0.0], abs=0.01)
+
+
+def test_exploration_mixes_gaussian_noise_and_random_actions_at_the_papers_rates():
+    torch.manual_seed(0)
+    n = 100_000
+
+    def explore(noise_eps, random_eps, base=0.5):
+        td = TensorDict({"action": torch.full((n, 4), base)}, batch_size=[n])
+        return HERExploration(noise_eps, random_eps)(td)["action"]
+
+    random_only = explore(0.0, 0.18)
+    replaced = (random_only != 0.5).all(-1)  # a random action replaces all four entries
+    assert replaced.float().mean().item() == pytest.approx(0.18, abs=0.005)
+    assert (
+        random_only[replaced].min() >= -1 and random_only[replaced].mean().abs() < 0.01
+    )  # uniform in [-1, 1]
+    assert explore(0.2, 0.0).max() <= 1.0  # clipped to the action box
+    assert explore(0.2, 0.0, base=0.0).std().item() == pytest.approx(0.2, abs=0.005)
+    mixed = explore(0.2, 0.18)
+    assert mixed.min() >= -1 and mixed.max() <= 1
+
+
+def test_loss_clips_the_target_and_penalises_large_actions():
+    agent = make_agent(PointGoalEnv(), TINY)
+    batch = _batch(agent, reward=5.0)  # impossible reward: the unclipped target would be > 0
+    _, info = agent.loss.loss_value(batch)
+    assert info["target_mean"].item() == 0.0
+    batch = _batch(agent, reward=-1000.0)
+    _, info = agent.loss.loss_value(batch)
+    assert info["target_mean"].item() == pytest.approx(-50.0)
+    with_penalty, _ = agent.loss.loss_actor(_batch(agent))
+    agent.loss.action_l2 = 0.0
+    without, _ = agent.loss.loss_actor(_batch(agent))
+    actions = agent.actor(_batch(agent)["observation"], _batch(agent)["desired_goal"])
+    assert (with_penalty - without).item() == pytest.approx(actions.square().mean().item(), rel=1e-4)
+
+
+def _batch(agent, reward=-1.0, n=32):
+    g = torch.Generator().manual_seed(0)
+    rand = lambda *shape: torch.rand(*shape, generator=g)  # noqa: E731
+    return TensorDict(
+        {
+            "observation": rand(n, 2),
+            "desired_goal": rand(n, 2),
+            "action": rand(n, 2) * 2 - 1,
+            "next": {
+                "observation": rand(n, 2),
+                "desired_goal": rand(n, 2),
+                "reward": torch.full((n, 1), reward),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[n],
+    )
+
+
+def test_learns_the_tiny_goal_env_within_seconds():
+    result = train(PointGoalEnv, TINY, progress=False)
+    assert result.history[-1].success_rate >= 0.9, [m.success_rate for m in result.history]
+    assert result.history[0].success_rate < 0.5  # it was learnt, not given
+
+
+def test_training_updates_the_networks_the_policy_acts_with():
+    config = dataclasses.replace(TINY, epochs=1)
+    agent = make_agent(PointGoalEnv(), config)
+    before = [p.detach().clone() for p in agent.policy.actor.parameters()]
+    train(PointGoalEnv, config, agent=agent, progress=False)
+    assert agent.updates == config.cycles_per_epoch * config.updates_per_cycle
+    assert agent.env_steps == config.episodes_per_epoch * PointGoalEnv.horizon
+    trained = {p.data_ptr() for p in agent.loss.actor_network_params.values(True, True)}
+    assert {p.data_ptr() for p in agent.policy.actor.parameters()} == trained
+    assert any(not torch.equal(b, p) for b, p in zip(before, agent.policy.actor.parameters()))
+    assert agent.observation_normalizer.count.item() == agent.env_steps
+
+
+def test_seeded_runs_are_reproducible():
+    config = dataclasses.replace(TINY, epochs=2)
+    a, b = train(PointGoalEnv, config, progress=False), train(PointGoalEnv, config, progress=False)
+    for x, y in zip(a.agent.actor.parameters(), b.agent.actor.parameters()):
+        assert torch.equal(x, y)
+    c = train(PointGoalEnv, dataclasses.replace(config, seed=1), progress=False)
+    assert not torch.equal(next(a.agent.actor.parameters()), next(c.agent.actor.parameters()))
+
+
+def test_a_checkpoint_resumes_training_exactly(tmp_path):
+    config = dataclasses.replace(TINY, epochs=2)
+    straight = train(PointGoalEnv, config, progress=False)
+    first = train(PointGoalEnv, dataclasses.replace(config, epochs=1), progress=False)
+    first.agent.save(tmp_path / "checkpoint.pt", include_replay=True)
+    resumed = train(
+        PointGoalEnv,
+        dataclasses.replace(config, epochs=1),
+        agent=Agent.load(tmp_path / "checkpoint.pt"),
+        progress=False,
+    )
+    assert resumed.agent.epoch == 2 and resumed.agent.updates == straight.agent.updates
+    for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
+        assert torch.equal(x, y)
+    assert resumed.history[-1].success_rate == straight.history[-1].success_rate
+
+
+def test_the_policy_artefact_maps_the_20_dim_state_and_exports():
+    agent = make_agent(_lever_like_env(), AgentConfig())
+    agent.observation_normalizer.update(torch.randn(100, 19))
+    policy = agent.state_policy()
+    state = torch.randn(8, 20)
+    expected = agent.policy(state[:, :19], state[:, 19:])
+    torch.testing.assert_close(policy(state), expected)
+    exported = torch.export.export(policy, (state,))
+    torch.testing.assert_close(exported.module()(state), expected)
+    assert isinstance(policy, torch.nn.Module) and policy(state).abs().max() <= 1
+    np.testing.assert_array_equal(
+        policy.policy.observation_normalizer.mean.numpy(), agent.observation_normalizer.mean.numpy()
+    )
