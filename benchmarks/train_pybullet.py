@@ -125,9 +125,8 @@ def main() -> None:
     floor = runs[0]["updates"] * update_s + (runs[0]["env_steps"] + eval_steps) * physics_s
     median_wall = float(np.median([r["wall_s"] for r in runs]))
 
-    print(
-        f"\n{'seed':>4} {'held-out':>9} {'wall s':>7} {'steps/s':>8} {'updates/s':>9}  success per epoch (every 5th)"
-    )
+    header = f"{'seed':>4} {'held-out':>9} {'wall s':>7} {'steps/s':>8} {'updates/s':>9}"
+    print(f"\n{header}  success per epoch (every 5th)")
     for r in runs:
         curve = " ".join(f"{s:.1f}" for s in r["success_per_epoch"][4::5])
         print(

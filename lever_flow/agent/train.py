@@ -261,7 +261,7 @@ def evaluate(policy: GoalPolicy, env: gym.Env, seeds: list[int]) -> float:
 
 def train(
     make_env: EnvFactory,
-    config: AgentConfig = AgentConfig(),
+    config: AgentConfig | None = None,
     *,
     agent: Agent | None = None,
     on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
@@ -269,6 +269,7 @@ def train(
 ) -> TrainResult:
     """Train for ``config.epochs`` epochs: from scratch, or on from ``agent`` (a loaded checkpoint resumes
     exactly: its counters seed the episodes and its RNG states continue)."""
+    config = config or AgentConfig()
     torch.set_num_threads(config.torch_threads)
     env, test_env = make_env(), make_env()
     if agent is None:
