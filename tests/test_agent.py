@@ -92,17 +92,18 @@ def test_exploration_mixes_gaussian_noise_and_random_actions_at_the_papers_rates
     assert mixed.min() >= -1 and mixed.max() <= 1
 
 
-def test_loss_clips_the_target_and_penalises_large_actions():
-    agent = make_agent(PointGoalEnv(), TINY)
-    batch = _batch(agent, reward=5.0)  # impossible reward: the unclipped target would be > 0
-    _, info = agent.loss.loss_value(batch)
-    assert info["target_mean"].item() == 0.0
-    batch = _batch(agent, reward=-1000.0)
-    _, info = agent.loss.loss_value(batch)
-    assert info["target_mean"].item() == pytest.approx(-50.0)
-    with_penalty, _ = agent.loss.loss_actor(_batch(agent))
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3"])
+def test_loss_clips_the_target_and_penalises_large_actions(algorithm):
+    agent = make_agent(PointGoalEnv(), dataclasses.replace(TINY, algorithm=algorithm))
+    value_loss = agent.loss.loss_value if algorithm == "ddpg" else agent.loss.value_loss
+    actor_loss = agent.loss.loss_actor if algorithm == "ddpg" else agent.loss.actor_loss
+    _, info = value_loss(_batch(agent, reward=5.0))  # impossible reward: unclipped targets would be > 0
+    assert info["target_value"].max().item() == 0.0
+    _, info = value_loss(_batch(agent, reward=-1000.0))
+    assert info["target_value"].min().item() == pytest.approx(-50.0)
+    with_penalty, _ = actor_loss(_batch(agent))
     agent.loss.action_l2 = 0.0
-    without, _ = agent.loss.loss_actor(_batch(agent))
+    without, _ = actor_loss(_batch(agent))
     actions = agent.actor(_batch(agent)["observation"], _batch(agent)["desired_goal"])
     assert (with_penalty - without).item() == pytest.approx(actions.square().mean().item(), rel=1e-4)
 
@@ -127,8 +128,9 @@ def _batch(agent, reward=-1.0, n=32):
     )
 
 
-def test_learns_the_tiny_goal_env_within_seconds():
-    result = train(PointGoalEnv, TINY, progress=False)
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3"])
+def test_learns_the_tiny_goal_env_within_seconds(algorithm):
+    result = train(PointGoalEnv, dataclasses.replace(TINY, algorithm=algorithm), progress=False)
     assert result.history[-1].success_rate >= 0.9, [m.success_rate for m in result.history]
     assert result.history[0].success_rate < 0.5  # it was learnt, not given
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 class AgentConfig:
     """DDPG + HER hyperparameters and the training budget."""
 
+    algorithm: str = "ddpg"  # or "td3": twin critics, target policy smoothing, delayed actor updates
     lr_actor: float = 1e-3  # 8e-4 in the fine-tune simulator
     lr_critic: float = 1e-3
     gamma: float = 0.98  # discount; targets are clipped to [-1/(1-gamma), 0]
@@ -28,10 +29,15 @@ class AgentConfig:
     grasp_start_probability: float = 0.5  # training episodes that start grasping the lever
     norm_clip: float = 5.0  # normalised inputs are clipped to +-norm_clip
     norm_eps: float = 0.01  # floor on the normaliser's std
+    td3_policy_noise: float = 0.2  # td3: std of the noise on the target action...
+    td3_noise_clip: float = 0.5  # ...clipped to this
+    td3_actor_delay: int = 2  # td3: one actor update per this many critic updates
     seed: int = 0
     torch_threads: int = 2
 
     def __post_init__(self):
+        if self.algorithm not in ("ddpg", "td3"):
+            raise ValueError(f"algorithm={self.algorithm!r} is not one of ddpg, td3")
         if self.episodes_per_epoch % self.episodes_per_cycle:
             raise ValueError(
                 f"episodes_per_epoch={self.episodes_per_epoch} is not a multiple of "

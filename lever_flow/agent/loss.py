@@ -1,18 +1,43 @@
-"""TorchRL's ``DDPGLoss`` with the two terms of the HER reference code it lacks: target clipping and an
-L2 penalty on the actor's actions."""
+"""TorchRL's ``DDPGLoss`` and ``TD3Loss`` with the two terms of the HER reference code they lack: targets
+clipped to the range of returns, and an L2 penalty on the actor's actions."""
 
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.objectives import DDPGLoss, ValueEstimators
-from torchrl.objectives.utils import distance_loss
+from torchrl.objectives import DDPGLoss, TD3Loss
+from torchrl.objectives.value import TD0Estimator
+
+
+class ClippedTD0Estimator(TD0Estimator):
+    """r + gamma Q'(s', a'), clipped to ``target_clip`` (returns of a -1/0 reward lie in [-1/(1-gamma), 0])."""
+
+    def __init__(self, *, target_clip: tuple[float, float], **kwargs):
+        super().__init__(**kwargs)
+        self.target_clip = target_clip
+
+    def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs):
+        estimate = super().value_estimate(
+            tensordict, target_params=target_params, next_value=next_value, **kwargs
+        )
+        return estimate.clamp(*self.target_clip)
+
+
+def _clipped_estimator(loss, value_network, gamma: float, target_clip: tuple[float, float]) -> None:
+    estimator = ClippedTD0Estimator(gamma=gamma, value_network=value_network, target_clip=target_clip)
+    keys = loss.tensor_keys
+    estimator.set_keys(
+        value=keys.state_action_value, reward=keys.reward, done=keys.done, terminated=keys.terminated
+    )
+    loss._value_estimator = estimator
 
 
 class HERDDPGLoss(DDPGLoss):
-    """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s')), low, high))^2.
-    Actor: -Q(s, pi(s)) + action_l2 * mean(pi(s)^2). Target actor and critic are both delayed."""
+    """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s'))))^2; actor: -Q(s, pi(s)) + action_l2 mean(pi(s)^2).
+    Target actor and critic are both delayed (Polyak-averaged by ``SoftUpdate``)."""
+
+    value_loss_key = "loss_value"
 
     def __init__(
         self,
@@ -24,20 +49,8 @@ class HERDDPGLoss(DDPGLoss):
         target_clip: tuple[float, float],
     ):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
-        self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+        _clipped_estimator(self, self.actor_critic, gamma, target_clip)
         self.action_l2 = action_l2
-        self.target_clip = target_clip
-
-    def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        observed = tensordict.select(*self.value_network.in_keys, strict=False).detach()
-        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
-            self.value_network(observed)
-        predicted = observed.get(self.tensor_keys.state_action_value).squeeze(-1)
-        with torch.no_grad():
-            target = self.value_estimator.value_estimate(tensordict, target_params=self._cached_target_params)
-            target = target.squeeze(-1).clamp(*self.target_clip)
-        loss = distance_loss(predicted, target, loss_function=self.loss_function).mean()
-        return loss, {"q_mean": predicted.detach().mean(), "target_mean": target.mean()}
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         acting = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
@@ -47,10 +60,60 @@ class HERDDPGLoss(DDPGLoss):
             acting = self.value_network(acting)
         action = acting.get(self.actor_network.out_keys[0])
         q = acting.get(self.tensor_keys.state_action_value).squeeze(-1)
-        loss = -q.mean() + self.action_l2 * action.square().mean()
-        return loss, {}
+        return -q.mean() + self.action_l2 * action.square().mean(), {}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        loss_value, value_info = self.loss_value(tensordict)
+        loss_value, info = self.loss_value(tensordict)
         loss_actor, _ = self.loss_actor(tensordict)
-        return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, **value_info}, batch_size=[])
+        return TensorDict(
+            {
+                "loss_actor": loss_actor,
+                "loss_value": loss_value,
+                "q_mean": info["pred_value"].mean().detach(),
+            },
+            batch_size=[],
+        )
+
+
+class HERTD3Loss(TD3Loss):
+    """TD3 (twin critics, target policy smoothing) with the same clipped targets and action penalty; the
+    training loop delays the actor's updates."""
+
+    value_loss_key = "loss_qvalue"
+
+    def __init__(
+        self,
+        actor: TensorDictModule,
+        critic: TensorDictModule,
+        *,
+        gamma: float,
+        action_l2: float,
+        target_clip: tuple[float, float],
+        policy_noise: float,
+        noise_clip: float,
+    ):
+        super().__init__(
+            actor,
+            critic,
+            bounds=(-1.0, 1.0),
+            policy_noise=policy_noise,
+            noise_clip=noise_clip,
+            loss_function="l2",
+        )
+        _clipped_estimator(self, None, gamma, target_clip)
+        self.action_l2 = action_l2
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        loss, info = super().actor_loss(tensordict)
+        acting = tensordict.select(*self.actor_network.in_keys, strict=False)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            action = self.actor_network(acting).get(self.actor_network.out_keys[0])
+        return loss + self.action_l2 * action.square().mean(), info
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        loss_actor, _ = self.actor_loss(tensordict)
+        loss_value, info = self.value_loss(tensordict)
+        return TensorDict(
+            {"loss_actor": loss_actor, "loss_qvalue": loss_value, "q_mean": info["pred_value"][0].mean()},
+            batch_size=[],
+        )

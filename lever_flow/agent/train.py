@@ -24,7 +24,7 @@ from tqdm import tqdm
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.exploration import HERExploration
 from lever_flow.agent.her import HindsightReplayBuffer, relabel
-from lever_flow.agent.loss import HERDDPGLoss
+from lever_flow.agent.loss import HERDDPGLoss, HERTD3Loss
 from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
 from lever_flow.agent.normalizer import Normalizer
 
@@ -82,24 +82,30 @@ class Agent:
         self.goal_normalizer = Normalizer(goal_size, config.norm_clip, config.norm_eps)
         self.actor = Actor(observation_size, goal_size, action_size, config.hidden_sizes)
         self.critic = Critic(observation_size, goal_size, action_size, config.hidden_sizes)
-        self.loss = HERDDPGLoss(
-            TensorDictModule(self.actor, in_keys=["observation", "desired_goal"], out_keys=["action"]),
-            TensorDictModule(
-                self.critic,
-                in_keys=["observation", "desired_goal", "action"],
-                out_keys=["state_action_value"],
-            ),
-            gamma=config.gamma,
-            action_l2=config.action_l2,
-            target_clip=config.target_clip,
+        actor_module = TensorDictModule(
+            self.actor, in_keys=["observation", "desired_goal"], out_keys=["action"]
         )
+        critic_module = TensorDictModule(
+            self.critic, in_keys=["observation", "desired_goal", "action"], out_keys=["state_action_value"]
+        )
+        terms = {"gamma": config.gamma, "action_l2": config.action_l2, "target_clip": config.target_clip}
+        if config.algorithm == "td3":
+            self.loss = HERTD3Loss(
+                actor_module,
+                critic_module,
+                policy_noise=config.td3_policy_noise,
+                noise_clip=config.td3_noise_clip,
+                **terms,
+            )
+            critic_params = self.loss.qvalue_network_params
+        else:
+            self.loss = HERDDPGLoss(actor_module, critic_module, **terms)
+            critic_params = self.loss.value_network_params
         self.target_updater = SoftUpdate(self.loss, eps=config.polyak)
         self.actor_optimizer = torch.optim.Adam(
             self.loss.actor_network_params.values(True, True), config.lr_actor
         )
-        self.critic_optimizer = torch.optim.Adam(
-            self.loss.value_network_params.values(True, True), config.lr_critic
-        )
+        self.critic_optimizer = torch.optim.Adam(critic_params.values(True, True), config.lr_critic)
         self.replay_generator = torch.Generator().manual_seed(config.seed)
         self.replay: HindsightReplayBuffer | None = None
         self.epoch = self.env_steps = self.updates = self.episodes = 0
@@ -124,15 +130,26 @@ class Agent:
         return batch
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One gradient step of critic and actor on a (raw) replay batch."""
-        losses = self.loss(self.normalize(batch))
+        """One gradient step of the critic (and, unless TD3 delays it, the actor) on a raw replay batch."""
+        batch = self.normalize(batch)
         self.critic_optimizer.zero_grad()
         self.actor_optimizer.zero_grad()
-        (losses["loss_value"] + losses["loss_actor"]).backward()  # disjoint parameters: one backward
+        update_actor = self.config.algorithm == "ddpg" or self.updates % self.config.td3_actor_delay == 0
+        if update_actor:
+            losses = self.loss(batch)
+            critic_loss, actor_loss = losses[self.loss.value_loss_key], losses["loss_actor"]
+            (critic_loss + actor_loss).backward()  # disjoint parameters: one backward serves both
+            self.actor_optimizer.step()
+        else:
+            critic_loss, info = self.loss.value_loss(batch)
+            critic_loss.backward()
+            losses = {"q_mean": info["pred_value"][0].mean()}
         self.critic_optimizer.step()
-        self.actor_optimizer.step()
         self.updates += 1
-        return {key: float(value.detach()) for key, value in losses.items()}
+        out = {"critic_loss": float(critic_loss.detach()), "q_mean": float(losses["q_mean"])}
+        if update_actor:
+            out["actor_loss"] = float(actor_loss.detach())
+        return out
 
     # --- checkpoints -------------------------------------------------------------------------------
 
@@ -331,8 +348,8 @@ def train(
         metrics = EpochMetrics(
             epoch=agent.epoch,
             success_rate=success,
-            critic_loss=float(np.mean([x["loss_value"] for x in losses])),
-            actor_loss=float(np.mean([x["loss_actor"] for x in losses])),
+            critic_loss=float(np.mean([x["critic_loss"] for x in losses])),
+            actor_loss=float(np.mean([x["actor_loss"] for x in losses if "actor_loss" in x])),
             q_mean=float(np.mean([x["q_mean"] for x in losses])),
             env_steps=agent.env_steps,
             updates=agent.updates,
