@@ -11,7 +11,7 @@ from torchrl.objectives.value import TD0Estimator
 
 
 class ClippedTD0Estimator(TD0Estimator):
-    """r + gamma Q'(s', a'), clipped to ``target_clip`` (returns of a -1/0 reward lie in [-1/(1-gamma), 0])."""
+    """r + gamma Q'(s', a'), clipped to ``target_clip``: returns of a -1/0 reward lie in [-1/(1-gamma), 0]."""
 
     def __init__(self, *, target_clip: tuple[float, float], **kwargs):
         super().__init__(**kwargs)
