@@ -77,5 +77,65 @@ def oracle(
     )
 
 
+class Algorithm(StrEnum):
+    ddpg = "ddpg"
+    td3 = "td3"
+
+
+@app.command()
+def train(
+    backend: Annotated[Backend, typer.Option(help="Simulator to train in.")] = Backend.pybullet,
+    epochs: Annotated[int, typer.Option(min=1, help="Epochs of 30 episodes (the paper: 50).")] = 50,
+    seed: Annotated[int, typer.Option(help="Seed of networks, exploration and episodes.")] = 0,
+    algorithm: Annotated[Algorithm, typer.Option(help="DDPG as in the paper, or TD3.")] = Algorithm.ddpg,
+    lr: Annotated[float | None, typer.Option(help="Actor and critic learning rate [default: 1e-3].")] = None,
+    randomize: Annotated[bool, typer.Option(help="Dynamics randomisation (MuJoCo only).")] = False,
+    checkpoint: Annotated[
+        str, typer.Option(help="Where to write the checkpoint after every epoch.")
+    ] = "agent.pt",
+    resume: Annotated[
+        bool, typer.Option(help="Continue from --checkpoint instead of starting afresh.")
+    ] = False,
+) -> None:
+    """Train DDPG + HER on the lever task, printing each epoch's test success rate."""
+    import dataclasses
+    import functools
+    from pathlib import Path
+
+    from envs.randomization import DynamicsRandomization
+    from envs.task import TaskConfig
+    from lever_flow.agent.config import AgentConfig
+    from lever_flow.agent.train import Agent
+    from lever_flow.agent.train import train as run_training
+
+    if randomize and backend is not Backend.mujoco:
+        raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
+    if resume and not Path(checkpoint).is_file():
+        raise typer.BadParameter(f"no checkpoint at {checkpoint}", param_hint="--checkpoint")
+    config = AgentConfig(epochs=epochs, seed=seed, algorithm=algorithm.value)
+    if lr is not None:
+        config = dataclasses.replace(config, lr_actor=lr, lr_critic=lr)
+    task = TaskConfig(
+        grasp_start_probability=config.grasp_start_probability,
+        randomization=DynamicsRandomization(enabled=randomize),
+    )
+    if backend is Backend.mujoco:
+        from envs.mujoco_sim import LeverMuJoCoEnv as Env
+    else:
+        from envs.pybullet_sim import LeverPyBulletEnv as Env
+    agent = Agent.load(checkpoint) if resume else None
+
+    def report(metrics, agent):
+        agent.save(checkpoint)
+        typer.echo(
+            f"epoch {metrics.epoch:>3}  success {metrics.success_rate:.2f}  critic {metrics.critic_loss:.4f}  "
+            f"q {metrics.q_mean:+.2f}  {metrics.env_steps_per_s:.0f} steps/s  "
+            f"{metrics.updates_per_s:.0f} updates/s"
+        )
+
+    result = run_training(functools.partial(Env, task), config, agent=agent, on_epoch=report)
+    typer.echo(f"final test success {result.success_rate:.2f}; checkpoint {checkpoint}")
+
+
 if __name__ == "__main__":
     app()

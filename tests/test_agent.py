@@ -10,7 +10,7 @@ from point_env import PointGoalEnv
 from tensordict import TensorDict
 
 from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.exploration import HERExploration
+from lever_flow.agent import exploration
 from lever_flow.agent.normalizer import Normalizer
 from lever_flow.agent.train import Agent, make_agent, train
 
@@ -77,8 +77,7 @@ def test_exploration_mixes_gaussian_noise_and_random_actions_at_the_papers_rates
     n = 100_000
 
     def explore(noise_eps, random_eps, base=0.5):
-        td = TensorDict({"action": torch.full((n, 4), base)}, batch_size=[n])
-        return HERExploration(noise_eps, random_eps)(td)["action"]
+        return exploration.explore(torch.full((n, 4), base), noise_eps, random_eps)
 
     random_only = explore(0.0, 0.18)
     replaced = (random_only != 0.5).all(-1)  # a random action replaces all four entries

@@ -15,14 +15,14 @@ import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.envs import GymWrapper
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
 from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.exploration import HERExploration
+from lever_flow.agent.exploration import ExploringPolicy
 from lever_flow.agent.her import HindsightReplayBuffer, relabel
 from lever_flow.agent.loss import HERDDPGLoss, HERTD3Loss
 from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
@@ -225,9 +225,10 @@ def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
 def make_collector(env: gym.Env, agent: Agent) -> Collector:
     """TorchRL's collector over the env, acting with the paper's exploration: the actor's action plus
     N(0, noise_eps) (clipped to the action box), replaced by a uniform random action with random_eps."""
-    exploring = TensorDictSequential(
-        TensorDictModule(agent.policy, in_keys=["observation", "desired_goal"], out_keys=["action"]),
-        HERExploration(agent.config.noise_eps, agent.config.random_eps),
+    exploring = TensorDictModule(
+        ExploringPolicy(agent.policy, agent.config.noise_eps, agent.config.random_eps),
+        in_keys=["observation", "desired_goal"],
+        out_keys=["action"],
     )
     return Collector(
         GymWrapper(env),
