@@ -9,8 +9,8 @@ import torch
 from point_env import PointGoalEnv
 from tensordict import TensorDict
 
-from lever_flow.agent.config import AgentConfig
 from lever_flow.agent import exploration
+from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.normalizer import Normalizer
 from lever_flow.agent.train import Agent, make_agent, train
 
