@@ -128,8 +128,8 @@ def train(
     def report(metrics, agent):
         agent.save(checkpoint)
         typer.echo(
-            f"epoch {metrics.epoch:>3}  success {metrics.success_rate:.2f}  critic {metrics.critic_loss:.4f}  "
-            f"q {metrics.q_mean:+.2f}  {metrics.env_steps_per_s:.0f} steps/s  "
+            f"epoch {metrics.epoch:>3}  success {metrics.success_rate:.2f}  "
+            f"critic {metrics.critic_loss:.4f}  q {metrics.q_mean:+.2f}  {metrics.env_steps_per_s:.0f} steps/s  "
             f"{metrics.updates_per_s:.0f} updates/s"
         )
 
