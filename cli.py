@@ -129,8 +129,8 @@ def train(
         agent.save(checkpoint)
         typer.echo(
             f"epoch {metrics.epoch:>3}  success {metrics.success_rate:.2f}  "
-            f"critic {metrics.critic_loss:.4f}  q {metrics.q_mean:+.2f}  {metrics.env_steps_per_s:.0f} steps/s  "
-            f"{metrics.updates_per_s:.0f} updates/s"
+            f"critic {metrics.critic_loss:.4f}  q {metrics.q_mean:+.2f}  "
+            f"{metrics.env_steps_per_s:.0f} steps/s  {metrics.updates_per_s:.0f} updates/s"
         )
 
     result = run_training(functools.partial(Env, task), config, agent=agent, on_epoch=report)
