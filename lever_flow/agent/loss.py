@@ -104,11 +104,16 @@ class HERTD3Loss(TD3Loss):
         self.action_l2 = action_l2
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        loss, info = super().actor_loss(tensordict)
         acting = tensordict.select(*self.actor_network.in_keys, strict=False)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            action = self.actor_network(acting).get(self.actor_network.out_keys[0])
-        return loss + self.action_l2 * action.square().mean(), info
+            acting = self.actor_network(acting)
+        action = acting.get(self.actor_network.out_keys[0])
+        critic_input = acting.select(*self.qvalue_network.in_keys, strict=False).expand(
+            self.num_qvalue_nets, *acting.batch_size
+        )
+        q = self._vmap_qvalue_network00(critic_input, self._cached_detach_qvalue_network_params)
+        q_first = q.get(self.tensor_keys.state_action_value)[0].squeeze(-1)  # TD3: the first critic
+        return -q_first.mean() + self.action_l2 * action.square().mean(), {}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         loss_actor, _ = self.actor_loss(tensordict)
