@@ -44,3 +44,16 @@ def test_randomisation_outside_mujoco_is_refused_in_one_line():
     result = run("oracle", "--randomize")
     assert result.returncode == 2
     assert "needs --backend mujoco" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_train_resume_without_a_checkpoint_is_one_clear_line(tmp_path):
+    result = run("train", "--resume", "--checkpoint", str(tmp_path / "missing.pt"))
+    assert result.returncode == 2
+    assert "no checkpoint at" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_train_help_lists_its_options():
+    result = run("train", "--help")
+    assert result.returncode == 0
+    for option in ("--epochs", "--algorithm", "--resume", "--backend", "--lr"):
+        assert option in result.stdout
