@@ -307,6 +307,7 @@ def train(
     reward_fn = reward_fn_of(env)
     result = TrainResult(agent)
     bar = tqdm(total=config.epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
+    last_success, collect_total, first_step = 0.0, 0.0, agent.env_steps  # for the progress bar
 
     for _ in range(config.epochs):
         epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
@@ -339,6 +340,11 @@ def train(
             agent.target_updater.step()
             update_time += time.perf_counter() - t
             bar.update()
+            bar.set_postfix(
+                epoch=agent.epoch + 1,
+                success=f"{last_success:.2f}",
+                steps_per_s=f"{agent.env_steps / max(collect_total + collect_time, 1e-9):.0f}",
+            )
         # 4. deterministic test episodes on held-out seeds
         agent.epoch += 1
         seeds = [
