@@ -343,7 +343,7 @@ def train(
             bar.set_postfix(
                 epoch=agent.epoch + 1,
                 success=f"{last_success:.2f}",
-                steps_per_s=f"{agent.env_steps / max(collect_total + collect_time, 1e-9):.0f}",
+                steps_per_s=f"{(agent.env_steps - first_step) / max(collect_total + collect_time, 1e-9):.0f}",
             )
         # 4. deterministic test episodes on held-out seeds
         agent.epoch += 1
@@ -368,9 +368,7 @@ def train(
             seconds=time.perf_counter() - epoch_start,
         )
         result.history.append(metrics)
-        bar.set_postfix(
-            epoch=agent.epoch, success=f"{success:.2f}", steps_per_s=f"{metrics.env_steps_per_s:.0f}"
-        )
+        last_success, collect_total = success, collect_total + collect_time
         if on_epoch is not None:
             on_epoch(metrics, agent)
 
