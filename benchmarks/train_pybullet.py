@@ -115,7 +115,7 @@ def main() -> None:
                 "env_steps_per_s": round(float(np.mean([m.env_steps_per_s for m in history])), 1),
                 "updates_per_s": round(float(np.mean([m.updates_per_s for m in history])), 1),
                 "q_mean_per_epoch": [round(m.q_mean, 3) for m in history],
-            "critic_loss_per_epoch": [round(m.critic_loss, 5) for m in history],
+                "critic_loss_per_epoch": [round(m.critic_loss, 5) for m in history],
             }
         )
         print(f"seed {seed}: held-out success {held_out:.2f}, {wall:.0f} s", flush=True)

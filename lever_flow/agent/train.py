@@ -4,6 +4,7 @@ deterministic test episodes. Library pieces are TorchRL's: ``Collector``, storag
 
 from __future__ import annotations
 
+import functools
 import logging
 import random
 import time
@@ -17,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
-from torchrl.envs import GymWrapper
+from torchrl.envs import GymWrapper, SerialEnv
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
@@ -222,22 +223,29 @@ def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
     )
 
 
-def make_collector(env: gym.Env, agent: Agent) -> Collector:
-    """TorchRL's collector over the env, acting with the paper's exploration: the actor's action plus
-    N(0, noise_eps) (clipped to the action box), replaced by a uniform random action with random_eps."""
+def make_collector(make_env: EnvFactory, agent: Agent) -> Collector:
+    """TorchRL's collector over one env per episode of a cycle, stepped together (a ``SerialEnv``: the
+    policy and the collector's bookkeeping run once per step for all of them), acting with the paper's
+    exploration: the actor's action plus N(0, noise_eps), clipped, or with probability random_eps a
+    uniform random action. Each env's row of a batch is its whole episode."""
+    envs = SerialEnv(agent.config.episodes_per_cycle, functools.partial(_torchrl_env, make_env))
     exploring = TensorDictModule(
         ExploringPolicy(agent.policy, agent.config.noise_eps, agent.config.random_eps),
         in_keys=["observation", "desired_goal"],
         out_keys=["action"],
     )
     return Collector(
-        GymWrapper(env),
+        envs,
         exploring,
         frames_per_batch=agent.config.episodes_per_cycle * agent.horizon,
         total_frames=-1,
         reset_at_each_iter=True,  # every batch is whole episodes, starting at a reset
         auto_register_policy_transforms=False,
     )
+
+
+def _torchrl_env(make_env: EnvFactory) -> GymWrapper:
+    return GymWrapper(make_env())
 
 
 def make_replay(agent: Agent, env: gym.Env) -> HindsightReplayBuffer:
@@ -289,22 +297,22 @@ def train(
     exactly: its counters seed the episodes and its RNG states continue)."""
     config = config or AgentConfig()
     torch.set_num_threads(config.torch_threads)
-    env, test_env = make_env(), make_env()
+    test_env = make_env()  # also tells the agent the env's sizes and reward
     if agent is None:
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
         random.seed(config.seed)
-        agent = make_agent(env, config)
+        agent = make_agent(test_env, config)
     if agent.replay is None:
-        agent.replay = make_replay(agent, env)
+        agent.replay = make_replay(agent, test_env)
         stored = getattr(agent, "_stored_replay", None)
         if stored is not None:
             agent.replay.extend(stored)
     rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
-    collector = make_collector(env, agent)
+    collector = make_collector(make_env, agent)
     batches = iter(collector)
     torch.set_rng_state(rng)
-    reward_fn = reward_fn_of(env)
+    reward_fn = reward_fn_of(test_env)
     result = TrainResult(agent)
     bar = tqdm(total=config.epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
     last_success, collect_total, first_step = 0.0, 0.0, agent.env_steps  # for the progress bar
@@ -374,6 +382,5 @@ def train(
 
     bar.close()
     collector.shutdown()
-    env.close()
     test_env.close()
     return result
