@@ -16,6 +16,8 @@ Range = tuple[float, float]
 class DynamicsRandomization:
     """Ranges sampled uniformly, once per episode, when ``enabled``."""
 
+    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+
     enabled: bool = False
     lever_friction: Range = (0.03, 0.08)  # N·m of Coulomb friction at the lever axis
     lever_damping: Range = (0.005, 0.03)  # N·m·s/rad

@@ -51,6 +51,8 @@ RESET_OPTIONS = ("start", "lever_angle", "goal", "lever_position")
 class TaskConfig:
     """Everything that defines the task; defaults are the paper's numbers and ours from SPEC §1."""
 
+    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+
     horizon: int = 100  # steps per episode (ours); success does not end an episode
     control_period: float = 0.05  # s per step (ours)
     action_scale: float = 0.1  # a_s: rad of joint change per unit action

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 class AgentConfig:
     """DDPG + HER hyperparameters and the training budget."""
 
+    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+
     algorithm: str = "ddpg"  # or "td3": twin critics, target policy smoothing, delayed actor updates
     lr_actor: float = 1e-3  # 8e-4 in the fine-tune simulator
     lr_critic: float = 1e-3

@@ -1,0 +1,1 @@
+"""Declarative workflows: YAML stages (train, deploy, explain) run and tracked in MLflow."""

@@ -1,0 +1,116 @@
+"""Read a workflow file: YAML, command-line overrides, validation; every error is one line naming the file,
+line and key."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pydantic
+import yaml
+
+from lever_flow.workflow.schema import TrainParams, Workflow
+
+Key = tuple[str, ...]
+
+
+class WorkflowError(Exception):
+    """Bad input: a one-line message meant for the user."""
+
+
+@dataclass
+class LoadedWorkflow:
+    path: Path
+    workflow: Workflow
+    params: dict[str, Any]  # stage -> validated params (TrainParams for train stages)
+    document: dict  # the resolved YAML document, overrides applied
+
+    def stage_params(self, name: str) -> Any:
+        return self.params[name]
+
+
+def _lines(node: yaml.Node, key: Key = (), out: dict[Key, int] | None = None) -> dict[Key, int]:
+    """Line (1-based) of every mapping key in a composed YAML document."""
+    out = {} if out is None else out
+    if isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            child = (*key, str(key_node.value))
+            out[child] = key_node.start_mark.line + 1
+            _lines(value_node, child, out)
+    return out
+
+
+def _line_of(lines: dict[Key, int], key: Key) -> int | None:
+    for end in range(len(key), 0, -1):
+        if key[:end] in lines:
+            return lines[key[:end]]
+    return None
+
+
+def _override(document: dict, override: str) -> None:
+    """``STAGE.key.path=value`` sets ``stages.STAGE.params.key.path``; the value is read as YAML."""
+    if "=" not in override:
+        raise WorkflowError(f"override {override!r}: expected STAGE.key.path=value")
+    path, raw = override.split("=", 1)
+    keys = path.strip().split(".")
+    stages = document.get("stages") or {}
+    if len(keys) < 2 or keys[0] not in stages:
+        known = ", ".join(stages) or "none"
+        raise WorkflowError(f"override {override!r}: {keys[0]!r} is not a stage (stages: {known})")
+    target = stages[keys[0]].setdefault("params", {})
+    for key in keys[1:-1]:
+        target = target.setdefault(key, {})
+        if not isinstance(target, dict):
+            raise WorkflowError(f"override {override!r}: {key!r} is not a group of parameters")
+    try:
+        target[keys[-1]] = yaml.safe_load(raw)
+    except yaml.YAMLError as error:
+        raise WorkflowError(f"override {override!r}: value is not valid YAML ({error})") from None
+
+
+def _error(path: Path, lines: dict[Key, int], prefix: Key, error: pydantic.ValidationError) -> WorkflowError:
+    first = error.errors()[0]
+    key = (*prefix, *(str(part) for part in first["loc"]))
+    line = _line_of(lines, key)
+    where = f"{path}:{line}" if line else str(path)
+    dotted = ".".join(key) or "(document)"
+    message = first["msg"].removeprefix("Value error, ")
+    if first["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
+        message = "unknown key"
+    elif "input" in first and not isinstance(first["input"], dict):
+        message += f" (got {first['input']!r})"
+    return WorkflowError(f"{where}: {dotted}: {message}")
+
+
+def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> LoadedWorkflow:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise WorkflowError(f"{path}: cannot read the workflow file ({error.strerror})") from None
+    try:
+        document = yaml.safe_load(text)
+        lines = _lines(yaml.compose(text)) if text.strip() else {}
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        raise WorkflowError(f"{where}: not valid YAML: {getattr(error, 'problem', error)}") from None
+    if not isinstance(document, dict):
+        raise WorkflowError(f"{path}: a workflow is a mapping with 'name' and 'stages'")
+    for override in overrides:
+        _override(document, override)
+    try:
+        workflow = Workflow.model_validate(document)
+    except pydantic.ValidationError as error:
+        raise _error(path, lines, (), error) from None
+    params: dict[str, Any] = {}
+    for name, stage in workflow.stages.items():
+        if stage.kind == "train":
+            try:
+                params[name] = TrainParams.model_validate(stage.params)
+            except pydantic.ValidationError as error:
+                raise _error(path, lines, ("stages", name, "params"), error) from None
+        else:
+            params[name] = stage.params
+    return LoadedWorkflow(path, workflow, params, document)

@@ -1,0 +1,70 @@
+"""What a workflow file may say: named stages, each of a kind, with what it needs and its parameters.
+
+A stage's parameters are validated against the same config objects the code runs with (``AgentConfig``,
+``TaskConfig``), so a default lives in one place and an unknown key or a wrong type is an error.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from envs.task import TaskConfig
+from lever_flow.agent.config import AgentConfig
+
+STAGE_KINDS = ("train", "deploy", "explain")
+
+
+class TrainParams(BaseModel):
+    """A ``train`` stage: pretraining, or fine-tuning from the policy of the train stage it needs."""
+
+    model_config = ConfigDict(extra="forbid")
+    backend: Literal["pybullet", "mujoco"] = "pybullet"
+    agent: AgentConfig = AgentConfig()
+    task: TaskConfig = TaskConfig()
+    eval_episodes: Annotated[int, Field(ge=1)] = 100  # held-out seeded episodes scored after training
+
+
+class Stage(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["train", "deploy", "explain"]
+    needs: list[str] = []
+    params: dict[str, Any] = {}
+
+
+class Workflow(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    description: str = ""
+    stages: dict[str, Stage]
+
+    @model_validator(mode="after")
+    def _graph(self) -> Workflow:
+        for name, stage in self.stages.items():
+            for need in stage.needs:
+                if need not in self.stages:
+                    raise ValueError(f"stage {name!r} needs unknown stage {need!r}")
+        self.order()  # raises on a cycle
+        return self
+
+    def order(self) -> list[str]:
+        """Stage names, each after everything it needs (file order where free)."""
+        done: list[str] = []
+        visiting: list[str] = []
+
+        def visit(name: str) -> None:
+            if name in done:
+                return
+            if name in visiting:
+                cycle = " -> ".join([*visiting[visiting.index(name):], name])
+                raise ValueError(f"stages form a cycle: {cycle}")
+            visiting.append(name)
+            for need in self.stages[name].needs:
+                visit(need)
+            visiting.pop()
+            done.append(name)
+
+        for name in self.stages:
+            visit(name)
+        return done

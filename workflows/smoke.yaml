@@ -1,0 +1,19 @@
+# The paper's graph with tiny budgets: checks the whole pipeline in well under two minutes.
+name: smoke
+description: pretrain (PyBullet) -> finetune (MuJoCo), tiny budgets
+stages:
+  pretrain:
+    kind: train
+    params:
+      backend: pybullet
+      agent: {epochs: 1, episodes_per_epoch: 4, updates_per_cycle: 5, test_episodes: 2, batch_size: 64}
+      eval_episodes: 4
+  finetune:
+    kind: train
+    needs: [pretrain]
+    params:
+      backend: mujoco
+      agent: {epochs: 1, episodes_per_epoch: 2, updates_per_cycle: 5, test_episodes: 2, batch_size: 64,
+              lr_actor: 8.0e-4, lr_critic: 8.0e-4}
+      task: {randomization: {enabled: true}}
+      eval_episodes: 4
