@@ -137,5 +137,94 @@ def train(
     typer.echo(f"final test success {result.success_rate:.2f}; checkpoint {checkpoint}")
 
 
+def _fail(message: str) -> None:
+    """Bad input: one line on stderr, exit code 2, no traceback."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def run(
+    file: Annotated[str, typer.Argument(help="Workflow YAML, e.g. workflows/paper.yaml.")],
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", "-S", help="Override a parameter: STAGE.key.path=value.")
+    ] = None,
+    dry_run: Annotated[bool, typer.Option(help="Validate and print the plan; run nothing.")] = False,
+    force: Annotated[
+        list[str] | None, typer.Option(help="Re-run STAGE even if a cached run matches.")
+    ] = None,
+    tracking_uri: Annotated[
+        str | None,
+        typer.Option(help="MLflow tracking URI [default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db]."),
+    ] = None,
+) -> None:
+    """Run a workflow; prints the workflow's MLflow run id."""
+    from lever_flow.workflow.engine import run_workflow
+    from lever_flow.workflow.loader import WorkflowError, load_workflow
+
+    try:
+        loaded = load_workflow(file, tuple(set_ or ()))
+        if dry_run:
+            for name in loaded.workflow.order():
+                stage = loaded.workflow.stages[name]
+                needs = f" <- {', '.join(stage.needs)}" if stage.needs else ""
+                typer.echo(f"{name}: {stage.kind}{needs}")
+            return
+        run_id = run_workflow(loaded, force=tuple(force or ()), tracking_uri=tracking_uri, echo=typer.echo)
+    except WorkflowError as error:
+        _fail(str(error))
+    typer.echo(f"workflow run {run_id}")
+
+
+@app.command()
+def runs(
+    tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
+    limit: Annotated[int, typer.Option(min=1, help="Most recent workflow runs to list.")] = 10,
+) -> None:
+    """List workflow runs with their stages' status and headline metrics."""
+    import datetime
+
+    import mlflow
+
+    from lever_flow import tracking
+
+    tracking.configure(tracking_uri)
+    experiments = [e.experiment_id for e in mlflow.search_experiments()]
+    if not experiments:
+        typer.echo("no workflow runs yet")
+        return
+    parents = mlflow.search_runs(
+        experiments,
+        filter_string=f"tags.`{tracking.tag('workflow')}` != ''",
+        order_by=["attributes.start_time DESC"],
+        max_results=limit,
+        output_format="list",
+    )
+    for parent in parents:
+        when = datetime.datetime.fromtimestamp(parent.info.start_time / 1000).strftime("%Y-%m-%d %H:%M")
+        typer.echo(
+            f"{parent.info.run_id}  {parent.data.tags.get(tracking.tag('workflow'))}  "
+            f"{parent.info.status}  {when}"
+        )
+        children = mlflow.search_runs(
+            [parent.info.experiment_id],
+            filter_string=f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'",
+            output_format="list",
+        )
+        for child in sorted(children, key=lambda run: run.info.start_time):
+            source = child.data.tags.get(tracking.tag("cached_from"))
+            metrics = child.data.metrics if source is None else mlflow.get_run(source).data.metrics
+            headline = "  ".join(
+                f"{k} {metrics[k]:.2f}"
+                for k in (tracking.METRIC_EVAL_SUCCESS, tracking.METRIC_TRAIN_SUCCESS)
+                if k in metrics
+            )
+            state = "CACHED" if source else child.info.status
+            typer.echo(
+                f"    {child.data.tags.get(tracking.tag('stage'), child.info.run_name):<12} {state:<9} "
+                f"{headline}"
+            )
+
+
 if __name__ == "__main__":
     app()

@@ -152,6 +152,17 @@ class Agent:
             out["actor_loss"] = float(actor_loss.detach())
         return out
 
+    @classmethod
+    def fine_tune_from(cls, path: str | Path, config: AgentConfig) -> Agent:
+        """A new agent that starts from a checkpoint's networks, targets and normalisers, with fresh
+        optimisers at ``config``'s learning rates, an empty replay buffer and its own counters."""
+        state = torch.load(path, weights_only=False)
+        agent = cls(config, *state["sizes"])
+        agent.loss.load_state_dict(state["loss"])
+        agent.observation_normalizer.load_state_dict(state["observation_normalizer"])
+        agent.goal_normalizer.load_state_dict(state["goal_normalizer"])
+        return agent
+
     # --- checkpoints -------------------------------------------------------------------------------
 
     def state_dict(self, include_replay: bool = False) -> dict:
@@ -293,15 +304,17 @@ def train(
     on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train for ``config.epochs`` epochs: from scratch, or on from ``agent`` (a loaded checkpoint resumes
-    exactly: its counters seed the episodes and its RNG states continue)."""
+    """Train for ``config.epochs`` epochs: from scratch, from a fresh ``agent`` (fine-tuning, see
+    ``Agent.fine_tune_from``), or on from a loaded checkpoint (which resumes exactly: its counters seed the
+    episodes and its RNG states continue)."""
     config = config or AgentConfig()
     torch.set_num_threads(config.torch_threads)
     test_env = make_env()  # also tells the agent the env's sizes and reward
-    if agent is None:
+    if agent is None or agent.updates == 0:  # a fresh start (or fine-tune) seeds every random stream
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
         random.seed(config.seed)
+    if agent is None:
         agent = make_agent(test_env, config)
     if agent.replay is None:
         agent.replay = make_replay(agent, test_env)

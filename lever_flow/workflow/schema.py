@@ -57,7 +57,7 @@ class Workflow(BaseModel):
             if name in done:
                 return
             if name in visiting:
-                cycle = " -> ".join([*visiting[visiting.index(name):], name])
+                cycle = " -> ".join([*visiting[visiting.index(name) :], name])
                 raise ValueError(f"stages form a cycle: {cycle}")
             visiting.append(name)
             for need in self.stages[name].needs:

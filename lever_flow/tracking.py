@@ -1,0 +1,67 @@
+"""MLflow, used as its users expect: the default store, nested runs, flat parameter names, our tags."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import mlflow
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; artefacts under ./mlruns
+ARTIFACT_ROOT = Path("mlruns")
+TAG_PREFIX = "lever_flow."
+# metric names, one place (the workflow logs them, `lever-flow runs` reads them)
+METRIC_TRAIN_SUCCESS = "train/success_rate"
+METRIC_EVAL_SUCCESS = "eval/success_rate"
+
+
+def tag(name: str) -> str:
+    return TAG_PREFIX + name
+
+
+def configure(tracking_uri: str | None = None) -> str:
+    """Point MLflow at ``tracking_uri``, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db."""
+    uri = tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    mlflow.set_tracking_uri(uri)
+    return uri
+
+
+def experiment_id(name: str) -> str:
+    """The experiment of a workflow, created on first use (artefacts in ./mlruns for a local store)."""
+    existing = mlflow.get_experiment_by_name(name)
+    if existing is not None:
+        return existing.experiment_id
+    location = None
+    if mlflow.get_tracking_uri().startswith("sqlite:"):
+        location = (Path.cwd() / ARTIFACT_ROOT).resolve().as_uri()
+    return mlflow.create_experiment(name, artifact_location=location)
+
+
+def flatten(values: Any, prefix: str = "") -> dict[str, str]:
+    """Nested parameters as MLflow params: ``pretrain.agent.lr_actor`` -> ``0.001``."""
+    if isinstance(values, dict):
+        out: dict[str, str] = {}
+        for key, value in values.items():
+            out.update(flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    if isinstance(values, (list, tuple)):
+        return {prefix: json.dumps(list(values))}
+    return {prefix: str(values)}
+
+
+def code_version() -> str:
+    """The git commit of the code that runs; with uncommitted changes, plus a hash of them."""
+    root = Path(__file__).resolve().parent.parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True).stdout
+
+    try:
+        commit, diff = git("rev-parse", "HEAD").strip(), git("diff", "HEAD")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"{commit}-dirty-{hashlib.sha256(diff.encode()).hexdigest()[:12]}" if diff else commit

@@ -1,0 +1,91 @@
+"""The ``train`` stage: pretrain, or fine-tune from the upstream train stage's checkpoint, tracked in MLflow."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import tempfile
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import torch
+from mlflow.models import ModelSignature
+from mlflow.types import Schema, TensorSpec
+
+from envs.task import ACTION_SIZE, STATE_SIZE
+from lever_flow import tracking
+from lever_flow.agent.train import Agent, EpochMetrics, evaluate, train
+from lever_flow.workflow.schema import TrainParams
+
+CHECKPOINT = "checkpoint/agent.pt"  # artefact path of a train stage's checkpoint
+HELD_OUT_SEED = 5_000_000  # eval/success_rate seeds: used by no training or test episode
+
+
+def _env_class(backend: str):
+    if backend == "mujoco":
+        from envs.mujoco_sim import LeverMuJoCoEnv
+
+        return LeverMuJoCoEnv
+    from envs.pybullet_sim import LeverPyBulletEnv
+
+    return LeverPyBulletEnv
+
+
+def run_train_stage(params: TrainParams, upstream_run_id: str | None) -> dict[str, float]:
+    """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model."""
+    config = params.agent
+    task = dataclasses.replace(params.task, grasp_start_probability=config.grasp_start_probability)
+    make_env = functools.partial(_env_class(params.backend), task)
+    with tempfile.TemporaryDirectory() as workdir:
+        agent = None
+        if upstream_run_id is not None:  # fine-tune: start from the upstream stage's policy and critic
+            checkpoint = mlflow.artifacts.download_artifacts(
+                run_id=upstream_run_id, artifact_path=CHECKPOINT, dst_path=workdir
+            )
+            agent = Agent.fine_tune_from(checkpoint, config)
+            mlflow.set_tag(tracking.tag("init_from"), upstream_run_id)
+        path = Path(workdir) / "agent.pt"
+
+        def log_epoch(metrics: EpochMetrics, agent: Agent) -> None:
+            mlflow.log_metrics(
+                {
+                    tracking.METRIC_TRAIN_SUCCESS: metrics.success_rate,
+                    "train/critic_loss": metrics.critic_loss,
+                    "train/actor_loss": metrics.actor_loss,
+                    "train/q_mean": metrics.q_mean,
+                    "perf/env_steps_per_s": metrics.env_steps_per_s,
+                    "perf/updates_per_s": metrics.updates_per_s,
+                },
+                step=metrics.epoch,
+            )
+            agent.save(path)
+
+        result = train(make_env, config, agent=agent, on_epoch=log_epoch)
+        agent = result.agent
+        env = make_env()
+        seeds = [HELD_OUT_SEED + config.seed * 10_000 + i for i in range(params.eval_episodes)]
+        success = evaluate(agent.policy, env, seeds)
+        env.close()
+        mlflow.log_metric(tracking.METRIC_EVAL_SUCCESS, success, step=agent.epoch)
+        agent.save(path)
+        mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
+        log_policy(agent)
+    return {tracking.METRIC_EVAL_SUCCESS: success}
+
+
+POLICY_SIGNATURE = ModelSignature(
+    inputs=Schema([TensorSpec(np.dtype(np.float32), (-1, STATE_SIZE), "state")]),
+    outputs=Schema([TensorSpec(np.dtype(np.float32), (-1, ACTION_SIZE), "action")]),
+)
+
+
+def log_policy(agent: Agent) -> None:
+    """The policy artefact as an MLflow model (torch.export, dynamic batch: the example has two rows)."""
+    mlflow.pytorch.log_model(
+        agent.state_policy(),
+        name="policy",
+        signature=POLICY_SIGNATURE,
+        input_example=torch.zeros(2, STATE_SIZE),
+        pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+    )
