@@ -1,4 +1,4 @@
-"""The ``train`` stage: pretrain, or fine-tune from the upstream train stage's checkpoint, tracked in MLflow."""
+"""The ``train`` stage: pretrain, or fine-tune from the upstream train stage, tracked in MLflow."""
 
 from __future__ import annotations
 

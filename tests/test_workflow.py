@@ -1,0 +1,135 @@
+"""Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+ROOT = Path(__file__).resolve().parent.parent
+SMOKE = ROOT / "workflows" / "smoke.yaml"
+BIN = Path(sys.executable).parent
+
+
+def lever_flow(cwd: Path, *args: str):
+    return subprocess.run([str(BIN / "lever-flow"), *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def client(cwd: Path) -> MlflowClient:
+    return MlflowClient(tracking_uri=f"sqlite:///{cwd / 'mlflow.db'}")
+
+
+def runs_of(cwd: Path):
+    c = client(cwd)
+    return [run for e in c.search_experiments() for run in c.search_runs([e.experiment_id])]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One smoke workflow run, shared by the checks below."""
+    cwd = tmp_path_factory.mktemp("smoke")
+    result = lever_flow(cwd, "run", str(SMOKE), "-S", "pretrain.agent.seed=3")
+    assert result.returncode == 0, result.stderr[-2000:]
+    run_id = result.stdout.strip().splitlines()[-1].split()[-1]
+    return cwd, run_id, result
+
+
+def test_the_smoke_workflow_makes_a_parent_run_with_a_child_per_stage(smoke):
+    cwd, run_id, _ = smoke
+    c = client(cwd)
+    parent = c.get_run(run_id)
+    assert parent.info.status == "FINISHED" and parent.data.tags["lever_flow.workflow"] == "smoke"
+    children = [r for r in runs_of(cwd) if r.data.tags.get("mlflow.parentRunId") == run_id]
+    stages = {r.data.tags["lever_flow.stage"]: r for r in children}
+    assert set(stages) == {"pretrain", "finetune"}
+    assert all(r.info.status == "FINISHED" and r.info.experiment_id == parent.info.experiment_id
+               for r in children)
+    assert "workflow.yaml" in [a.path for a in c.list_artifacts(run_id)]
+    assert parent.data.tags["mlflow.source.git.commit"]
+
+
+def test_parameters_metrics_and_artefacts_are_logged(smoke):
+    cwd, run_id, _ = smoke
+    c = client(cwd)
+    pretrain = next(r for r in runs_of(cwd) if r.data.tags.get("lever_flow.stage") == "pretrain"
+                    and r.data.tags.get("mlflow.parentRunId") == run_id)
+    params = pretrain.data.params
+    assert params["pretrain.agent.lr_actor"] == "0.001" and params["pretrain.agent.seed"] == "3"
+    assert params["pretrain.backend"] == "pybullet" and "pretrain.task.randomization.enabled" in params
+    history = c.get_metric_history(pretrain.info.run_id, "train/success_rate")
+    assert [m.step for m in history] == [1]
+    for name in ("train/critic_loss", "train/actor_loss", "train/q_mean", "perf/env_steps_per_s",
+                 "eval/success_rate"):
+        assert name in pretrain.data.metrics
+    artefacts = {a.path for a in c.list_artifacts(pretrain.info.run_id)}
+    assert {"checkpoint"} <= artefacts
+    assert [a.path for a in c.list_artifacts(pretrain.info.run_id, "checkpoint")] == ["checkpoint/agent.pt"]
+    assert pretrain.data.tags["lever_flow.config_hash"]
+
+
+def test_the_finetune_stage_starts_from_the_pretrain_policy(smoke):
+    cwd, run_id, _ = smoke
+    stages = {r.data.tags["lever_flow.stage"]: r for r in runs_of(cwd)
+              if r.data.tags.get("mlflow.parentRunId") == run_id}
+    finetune = stages["finetune"]
+    assert finetune.data.tags["lever_flow.init_from"] == stages["pretrain"].info.run_id
+    assert finetune.data.params["finetune.backend"] == "mujoco"
+    assert finetune.data.params["finetune.agent.lr_actor"] == "0.0008"
+
+
+def test_the_logged_policy_loads_and_maps_the_state_to_actions(smoke):
+    import mlflow
+    import torch
+
+    cwd, run_id, _ = smoke
+    mlflow.set_tracking_uri(f"sqlite:///{cwd / 'mlflow.db'}")
+    pretrain = next(r for r in runs_of(cwd) if r.data.tags.get("lever_flow.stage") == "pretrain")
+    models = mlflow.search_logged_models(experiment_ids=[pretrain.info.experiment_id], output_format="list")
+    model = next(m for m in models if m.source_run_id == pretrain.info.run_id)
+    policy = mlflow.pytorch.load_model(model.model_uri)
+    actions = policy(torch.zeros(3, 20))
+    assert actions.shape == (3, 4) and actions.abs().max() <= 1
+
+
+def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
+    cwd, run_id, _ = smoke
+    again = lever_flow(cwd, "run", str(SMOKE), "-S", "pretrain.agent.seed=3", "--force", "finetune")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "pretrain: cached" in again.stdout and "finetune: running" in again.stdout
+    listing = lever_flow(cwd, "runs")
+    assert listing.returncode == 0 and "CACHED" in listing.stdout and "smoke" in listing.stdout
+
+
+@pytest.mark.parametrize(
+    ("content", "overrides", "message"),
+    [
+        ("name: x\nstages:\n  a: {kind: train\n", [], "not valid YAML"),
+        ("name: x\nstages:\n  a:\n    kind: train\n    colour: red\n", [], ":5: stages.a.colour: unknown key"),
+        ("name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {lr_actor: fast}\n", [],
+         ":6: stages.a.params.agent.lr_actor: Input should be a valid number"),
+        ("name: x\nstages:\n  a: {kind: train, needs: [b]}\n  b: {kind: train, needs: [a]}\n", [], "cycle"),
+        ("name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n", [], "needs unknown stage 'ghost'"),
+        ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
+        ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
+        ("name: x\nstages:\n  a: {kind: train}\n  d: {kind: deploy, needs: [a]}\n", [], "not available"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, message):
+    workflow = tmp_path / "bad.yaml"
+    workflow.write_text(content)
+    args = ["run", str(workflow)]
+    for override in overrides:
+        args += ["-S", override]
+    result = lever_flow(tmp_path, *args)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in result.stderr, result.stderr
+    assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
+
+
+def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
+    result = lever_flow(tmp_path, "run", str(SMOKE), "--dry-run")
+    assert result.returncode == 0
+    assert result.stdout.splitlines() == ["pretrain: train", "finetune: train <- pretrain"]
+    assert not (tmp_path / "mlflow.db").exists()
