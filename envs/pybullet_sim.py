@@ -6,6 +6,7 @@ import contextlib
 import ctypes
 import os
 import sys
+import weakref
 
 import numpy as np
 
@@ -45,6 +46,12 @@ with _quiet():
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
+
+def _disconnect(client: BulletClient) -> None:
+    with contextlib.suppress(Exception):
+        client.disconnect()
+
+
 TIMESTEP = 1.0 / 240.0  # s, PyBullet's default physics step
 _JOINTS = (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)
 _FORCES = [ARM.joint(name).effort for name in _JOINTS]
@@ -58,6 +65,8 @@ class PyBulletSim:
         self.substeps = max(1, round(control_period / TIMESTEP))
         with _quiet():
             self.client = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        # disconnect when closed, collected or at exit, before pybullet itself is torn down
+        self._disconnect = weakref.finalize(self, _disconnect, self.client)
         c = self.client
         self.client_id = c._client  # BulletClient's connection id, for the direct calls below
         c.setTimeStep(TIMESTEP)
@@ -150,10 +159,8 @@ class PyBulletSim:
         return np.asarray(image, dtype=np.uint8).reshape(height, width, 4)[..., :3]
 
     def close(self) -> None:
-        if self.client is not None:
-            with contextlib.suppress(Exception):
-                self.client.disconnect()
-            self.client = None
+        self._disconnect()  # idempotent
+        self.client = None
 
 
 class LeverPyBulletEnv(LeverEnv):

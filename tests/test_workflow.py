@@ -13,7 +13,9 @@ BIN = Path(sys.executable).parent
 
 
 def lever_flow(cwd: Path, *args: str):
-    return subprocess.run([str(BIN / "lever-flow"), *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [str(BIN / "lever-flow"), *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
 
 
 def client(cwd: Path) -> MlflowClient:
@@ -43,8 +45,9 @@ def test_the_smoke_workflow_makes_a_parent_run_with_a_child_per_stage(smoke):
     children = [r for r in runs_of(cwd) if r.data.tags.get("mlflow.parentRunId") == run_id]
     stages = {r.data.tags["lever_flow.stage"]: r for r in children}
     assert set(stages) == {"pretrain", "finetune"}
-    assert all(r.info.status == "FINISHED" and r.info.experiment_id == parent.info.experiment_id
-               for r in children)
+    assert all(
+        r.info.status == "FINISHED" and r.info.experiment_id == parent.info.experiment_id for r in children
+    )
     assert "workflow.yaml" in [a.path for a in c.list_artifacts(run_id)]
     assert parent.data.tags["mlflow.source.git.commit"]
 
@@ -52,15 +55,24 @@ def test_the_smoke_workflow_makes_a_parent_run_with_a_child_per_stage(smoke):
 def test_parameters_metrics_and_artefacts_are_logged(smoke):
     cwd, run_id, _ = smoke
     c = client(cwd)
-    pretrain = next(r for r in runs_of(cwd) if r.data.tags.get("lever_flow.stage") == "pretrain"
-                    and r.data.tags.get("mlflow.parentRunId") == run_id)
+    pretrain = next(
+        r
+        for r in runs_of(cwd)
+        if r.data.tags.get("lever_flow.stage") == "pretrain"
+        and r.data.tags.get("mlflow.parentRunId") == run_id
+    )
     params = pretrain.data.params
     assert params["pretrain.agent.lr_actor"] == "0.001" and params["pretrain.agent.seed"] == "3"
     assert params["pretrain.backend"] == "pybullet" and "pretrain.task.randomization.enabled" in params
     history = c.get_metric_history(pretrain.info.run_id, "train/success_rate")
     assert [m.step for m in history] == [1]
-    for name in ("train/critic_loss", "train/actor_loss", "train/q_mean", "perf/env_steps_per_s",
-                 "eval/success_rate"):
+    for name in (
+        "train/critic_loss",
+        "train/actor_loss",
+        "train/q_mean",
+        "perf/env_steps_per_s",
+        "eval/success_rate",
+    ):
         assert name in pretrain.data.metrics
     artefacts = {a.path for a in c.list_artifacts(pretrain.info.run_id)}
     assert {"checkpoint"} <= artefacts
@@ -70,8 +82,11 @@ def test_parameters_metrics_and_artefacts_are_logged(smoke):
 
 def test_the_finetune_stage_starts_from_the_pretrain_policy(smoke):
     cwd, run_id, _ = smoke
-    stages = {r.data.tags["lever_flow.stage"]: r for r in runs_of(cwd)
-              if r.data.tags.get("mlflow.parentRunId") == run_id}
+    stages = {
+        r.data.tags["lever_flow.stage"]: r
+        for r in runs_of(cwd)
+        if r.data.tags.get("mlflow.parentRunId") == run_id
+    }
     finetune = stages["finetune"]
     assert finetune.data.tags["lever_flow.init_from"] == stages["pretrain"].info.run_id
     assert finetune.data.params["finetune.backend"] == "mujoco"
@@ -105,9 +120,16 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
     ("content", "overrides", "message"),
     [
         ("name: x\nstages:\n  a: {kind: train\n", [], "not valid YAML"),
-        ("name: x\nstages:\n  a:\n    kind: train\n    colour: red\n", [], ":5: stages.a.colour: unknown key"),
-        ("name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {lr_actor: fast}\n", [],
-         ":6: stages.a.params.agent.lr_actor: Input should be a valid number"),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    colour: red\n",
+            [],
+            ":5: stages.a.colour: unknown key",
+        ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {lr_actor: fast}\n",
+            [],
+            ":6: stages.a.params.agent.lr_actor: Input should be a valid number",
+        ),
         ("name: x\nstages:\n  a: {kind: train, needs: [b]}\n  b: {kind: train, needs: [a]}\n", [], "cycle"),
         ("name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n", [], "needs unknown stage 'ghost'"),
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
@@ -132,4 +154,18 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
     result = lever_flow(tmp_path, "run", str(SMOKE), "--dry-run")
     assert result.returncode == 0
     assert result.stdout.splitlines() == ["pretrain: train", "finetune: train <- pretrain"]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_the_paper_workflow_is_valid_and_refuses_stage_kinds_not_built_yet(tmp_path):
+    plan = lever_flow(tmp_path, "run", str(ROOT / "workflows" / "paper.yaml"), "--dry-run")
+    assert plan.returncode == 0
+    assert plan.stdout.splitlines() == [
+        "pretrain: train",
+        "finetune: train <- pretrain",
+        "deploy: deploy <- finetune",
+        "explain: explain <- deploy",
+    ]
+    result = lever_flow(tmp_path, "run", str(ROOT / "workflows" / "paper.yaml"))
+    assert result.returncode == 2 and "'deploy' is not available" in result.stderr
     assert not (tmp_path / "mlflow.db").exists()
