@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from enum import StrEnum
 from typing import Annotated
 
@@ -153,6 +154,9 @@ def run(
     force: Annotated[
         list[str] | None, typer.Option(help="Re-run STAGE even if a cached run matches.")
     ] = None,
+    resume: Annotated[
+        str | None, typer.Option(help="Continue workflow run RUN_ID from its first unfinished stage.")
+    ] = None,
     tracking_uri: Annotated[
         str | None,
         typer.Option(help="MLflow tracking URI [default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db]."),
@@ -170,10 +174,49 @@ def run(
                 needs = f" <- {', '.join(stage.needs)}" if stage.needs else ""
                 typer.echo(f"{name}: {stage.kind}{needs}")
             return
-        run_id = run_workflow(loaded, force=tuple(force or ()), tracking_uri=tracking_uri, echo=typer.echo)
+        run_id = run_workflow(
+            loaded, force=tuple(force or ()), tracking_uri=tracking_uri, resume_run_id=resume, echo=typer.echo
+        )
     except WorkflowError as error:
         _fail(str(error))
     typer.echo(f"workflow run {run_id}")
+
+
+@app.command()
+def stage(
+    name: Annotated[str, typer.Argument(help="The stage to run, e.g. explain.")],
+    run_id: Annotated[str, typer.Option(help="The workflow run whose upstream stages it uses.")],
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", "-S", help="Override a parameter: STAGE.key.path=value.")
+    ] = None,
+    tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
+) -> None:
+    """Run one stage of an existing workflow run again, on its upstream stages' artefacts."""
+    from lever_flow.workflow.engine import run_workflow, workflow_of_run
+    from lever_flow.workflow.loader import WorkflowError
+
+    try:
+        loaded = workflow_of_run(run_id, tuple(set_ or ()), tracking_uri)
+        run_workflow(loaded, tracking_uri=tracking_uri, resume_run_id=run_id, only=name, echo=typer.echo)
+    except WorkflowError as error:
+        _fail(str(error))
+    typer.echo(f"workflow run {run_id}")
+
+
+@app.command()
+def ui(
+    port: Annotated[int, typer.Option(help="Port of the MLflow UI on 127.0.0.1.")] = 5000,
+    tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
+) -> None:
+    """Start the MLflow UI on the current store."""
+    import os
+
+    from lever_flow import tracking
+
+    uri = tracking.configure(tracking_uri)
+    mlflow = os.path.join(os.path.dirname(sys.executable), "mlflow")
+    typer.echo(f"MLflow UI for {uri} on http://127.0.0.1:{port}")
+    os.execv(mlflow, [mlflow, "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port)])
 
 
 @app.command()

@@ -26,6 +26,7 @@ def tag(name: str) -> str:
 def configure(tracking_uri: str | None = None) -> str:
     """Point MLflow at ``tracking_uri``, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db."""
     uri = tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # keep errors to one line
     mlflow.set_tracking_uri(uri)
     return uri
 

@@ -169,3 +169,70 @@ def test_the_paper_workflow_is_valid_and_refuses_stage_kinds_not_built_yet(tmp_p
     result = lever_flow(tmp_path, "run", str(ROOT / "workflows" / "paper.yaml"))
     assert result.returncode == 2 and "'deploy' is not available" in result.stderr
     assert not (tmp_path / "mlflow.db").exists()
+
+
+def _engine_in(tmp_path, monkeypatch):
+    """The engine in-process on a temporary store, with a stage runner we can make fail."""
+    from lever_flow.workflow import engine
+    from lever_flow.workflow.loader import load_workflow
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")  # restored afterwards
+    real = engine._stage_runner("train")
+    failure = {}
+
+    def runner(kind):
+        def run(params, upstream):
+            if params.backend == "mujoco" and "exception" in failure:
+                raise failure["exception"]
+            return real(params, upstream)
+
+        return run
+
+    monkeypatch.setattr(engine, "_stage_runner", runner)
+    return engine, load_workflow(SMOKE), failure
+
+
+@pytest.mark.parametrize(
+    ("exception", "status"), [(RuntimeError("boom"), "FAILED"), (KeyboardInterrupt(), "KILLED")]
+)
+def test_a_failed_or_interrupted_workflow_is_marked_and_resumes_from_its_first_unfinished_stage(
+    tmp_path, monkeypatch, exception, status
+):
+    engine, loaded, failure = _engine_in(tmp_path, monkeypatch)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    failure["exception"] = exception
+    with pytest.raises(type(exception)):
+        engine.run_workflow(loaded, tracking_uri=uri, echo=lambda line: None)
+    runs = runs_of(tmp_path)
+    parent = next(r for r in runs if "lever_flow.workflow" in r.data.tags)
+    stages = {r.data.tags["lever_flow.stage"]: r for r in runs if "lever_flow.stage" in r.data.tags}
+    assert parent.info.status == status and stages["finetune"].info.status in ("FAILED", "KILLED")
+    assert stages["pretrain"].info.status == "FINISHED"
+    assert not [r for r in runs if r.info.status == "RUNNING"]
+    del failure["exception"]
+    said = []
+    engine.run_workflow(loaded, tracking_uri=uri, resume_run_id=parent.info.run_id, echo=said.append)
+    assert said[0].startswith("pretrain: finished earlier") and said[1].startswith("finetune: running")
+    assert client(tmp_path).get_run(parent.info.run_id).info.status == "FINISHED"
+
+
+def test_a_stage_reruns_inside_an_existing_workflow_run(smoke):
+    cwd, run_id, _ = smoke
+    result = lever_flow(cwd, "stage", "finetune", "--run-id", run_id)
+    assert result.returncode == 0, result.stderr[-2000:]
+    finetunes = [
+        r
+        for r in runs_of(cwd)
+        if r.data.tags.get("lever_flow.stage") == "finetune"
+        and r.data.tags.get("mlflow.parentRunId") == run_id
+    ]
+    assert len(finetunes) == 2
+    for args, message in [
+        (("stage", "finetune", "--run-id", "0123abcd"), "no workflow run '0123abcd'"),
+        (("stage", "ghost", "--run-id", run_id), "no stage 'ghost'"),
+        (("run", str(SMOKE), "--resume", "0123abcd"), "no workflow run '0123abcd'"),
+    ]:
+        bad = lever_flow(cwd, *args)
+        lines = [line for line in bad.stderr.splitlines() if line.strip()]
+        assert bad.returncode == 2 and len(lines) == 1 and message in lines[0], bad.stderr

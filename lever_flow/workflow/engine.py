@@ -7,6 +7,7 @@ import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, is_dataclass
+from pathlib import Path
 
 import mlflow
 import yaml
@@ -16,6 +17,7 @@ from lever_flow import tracking
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError
 
 HARDWARE_KINDS = {"deploy"}  # always run: the world is not a cache
+WORKFLOW_ARTEFACT = "workflow.yaml"  # the resolved workflow, logged on the workflow run
 
 
 @dataclass
@@ -69,44 +71,98 @@ def _stage_runner(kind: str) -> Callable:
     raise WorkflowError(f"stage kind {kind!r} is not available yet (its issue has not landed)")
 
 
+def _finished_stages(parent_run_id: str) -> dict[str, str]:
+    """Stages of a workflow run that finished: stage -> the run holding its results."""
+    children = mlflow.search_runs(
+        search_all_experiments=True,
+        filter_string=f"tags.`mlflow.parentRunId` = '{parent_run_id}' and attributes.status = 'FINISHED'",
+        output_format="list",
+    )
+    done = {}
+    for run in sorted(children, key=lambda r: r.info.start_time):
+        stage = run.data.tags.get(tracking.tag("stage"))
+        if stage:
+            done[stage] = run.data.tags.get(tracking.tag("cached_from"), run.info.run_id)
+    return done
+
+
+def _workflow_run(run_id: str, workflow_name: str | None = None):
+    try:
+        run = mlflow.get_run(run_id)
+    except mlflow.exceptions.MlflowException:
+        raise WorkflowError(f"no workflow run {run_id!r} in {mlflow.get_tracking_uri()}") from None
+    name = run.data.tags.get(tracking.tag("workflow"))
+    if name is None:
+        raise WorkflowError(f"run {run_id!r} is not a workflow run (it is a stage or another tool's run)")
+    if workflow_name is not None and name != workflow_name:
+        raise WorkflowError(f"run {run_id!r} is a run of workflow {name!r}, not {workflow_name!r}")
+    return run
+
+
 def run_workflow(
     loaded: LoadedWorkflow,
     *,
     force: tuple[str, ...] = (),
     tracking_uri: str | None = None,
+    resume_run_id: str | None = None,
+    only: str | None = None,
     echo: Callable[[str], None] = print,
 ) -> str:
-    """Run every stage; returns the parent run's id."""
+    """Run the stages of a workflow; returns the workflow run's id.
+
+    ``resume_run_id`` continues that workflow run: stages it finished are kept, the rest run. With
+    ``only``, just that stage runs (again) inside the given workflow run, on its upstream stages' results.
+    """
     workflow = loaded.workflow
-    unknown = [name for name in force if name not in workflow.stages]
-    if unknown:
-        raise WorkflowError(
-            f"--force {unknown[0]!r}: no such stage in {loaded.path} (stages: {', '.join(workflow.stages)})"
-        )
+    for name in (*force, *([only] if only else [])):
+        if name not in workflow.stages:
+            raise WorkflowError(f"no stage {name!r} in {loaded.path} (stages: {', '.join(workflow.stages)})")
     order = workflow.order()
-    for name in order:  # refuse before any run exists, not half-way through
+    for name in order if only is None else [only]:  # refuse before any run exists, not half-way through
         _stage_runner(workflow.stages[name].kind)
     tracking.configure(tracking_uri)
+    done: dict[str, str] = {}
+    if resume_run_id is not None:
+        _workflow_run(resume_run_id, workflow.name)
+        done = _finished_stages(resume_run_id)
+        if only is not None:
+            missing = [need for need in workflow.stages[only].needs if need not in done]
+            if missing:
+                raise WorkflowError(
+                    f"stage {only!r} needs {missing[0]!r}, which has no finished run in "
+                    f"workflow run {resume_run_id}"
+                )
     experiment_id = tracking.experiment_id(workflow.name)
     code = tracking.code_version()
     outcomes: dict[str, StageOutcome] = {}
     hashes: dict[str, str] = {}
-    parent = mlflow.start_run(
-        experiment_id=experiment_id,
-        run_name=workflow.name,
-        tags={
-            tracking.tag("workflow"): workflow.name,
-            tracking.tag("file"): str(loaded.path),
-            "mlflow.source.git.commit": code,
-            "mlflow.source.name": "lever-flow run",
-        },
-    )
+    if resume_run_id is not None:
+        parent = mlflow.start_run(run_id=resume_run_id)
+    else:
+        parent = mlflow.start_run(
+            experiment_id=experiment_id,
+            run_name=workflow.name,
+            tags={
+                tracking.tag("workflow"): workflow.name,
+                tracking.tag("file"): str(loaded.path),
+                "mlflow.source.git.commit": code,
+                "mlflow.source.name": "lever-flow run",
+            },
+        )
     try:
-        mlflow.log_text(yaml.safe_dump(loaded.document, sort_keys=False), "workflow.yaml")
+        if resume_run_id is None:
+            mlflow.log_text(yaml.safe_dump(loaded.document, sort_keys=False), WORKFLOW_ARTEFACT)
         for name in order:
             stage = workflow.stages[name]
             params = loaded.stage_params(name)
             hashes[name] = stage_hash(stage.kind, params, [hashes[n] for n in stage.needs], code)
+            keep = name in done and name not in force and name != only
+            if keep or (only is not None and name != only):
+                if name in done:
+                    outcomes[name] = StageOutcome(name, done[name], True, {})
+                    if only is None:
+                        echo(f"{name}: finished earlier in this workflow run (run {done[name]})")
+                continue
             tags = {
                 tracking.tag("stage"): name,
                 tracking.tag("kind"): stage.kind,
@@ -117,7 +173,7 @@ def run_workflow(
                 (outcomes[n].run_id for n in stage.needs if workflow.stages[n].kind == "train"), None
             )
             cached = None
-            if name not in force and stage.kind not in HARDWARE_KINDS:
+            if name not in force and name != only and stage.kind not in HARDWARE_KINDS:
                 cached = _cached_run(experiment_id, name, hashes[name])
             with mlflow.start_run(
                 experiment_id=experiment_id, run_name=name, nested=True, tags=tags
@@ -127,9 +183,8 @@ def run_workflow(
                     mlflow.set_tag(tracking.tag("upstream"), upstream)
                 if cached is not None:
                     mlflow.set_tag(tracking.tag("cached_from"), cached)
-                    metrics = mlflow.get_run(cached).data.metrics
                     echo(f"{name}: cached (run {cached})")
-                    outcomes[name] = StageOutcome(name, cached, True, metrics)
+                    outcomes[name] = StageOutcome(name, cached, True, mlflow.get_run(cached).data.metrics)
                     continue
                 echo(f"{name}: running ({stage.kind}, run {child.info.run_id})")
                 metrics = _stage_runner(stage.kind)(params, upstream)
@@ -143,6 +198,23 @@ def run_workflow(
         _end_all(RunStatus.to_string(RunStatus.FAILED))
         raise
     return parent.info.run_id
+
+
+def workflow_of_run(run_id: str, overrides: tuple[str, ...] = (), tracking_uri: str | None = None):
+    """The resolved workflow a workflow run ran (its ``workflow.yaml`` artefact), overrides applied."""
+    import tempfile
+
+    from lever_flow.workflow.loader import load_workflow
+
+    tracking.configure(tracking_uri)
+    _workflow_run(run_id)
+    with tempfile.TemporaryDirectory() as workdir:
+        path = mlflow.artifacts.download_artifacts(
+            run_id=run_id, artifact_path=WORKFLOW_ARTEFACT, dst_path=workdir
+        )
+        loaded = load_workflow(path, overrides)
+    loaded.path = Path(f"<workflow run {run_id}>/{WORKFLOW_ARTEFACT}")  # what messages should name
+    return loaded
 
 
 def _end_all(status: str) -> None:
