@@ -12,7 +12,6 @@ from typing import Any
 import mlflow
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; artefacts under ./mlruns
-ARTIFACT_ROOT = Path("mlruns")
 TAG_PREFIX = "lever_flow."
 # metric names, one place (the workflow logs them, `lever-flow runs` reads them)
 METRIC_TRAIN_SUCCESS = "train/success_rate"
@@ -32,14 +31,9 @@ def configure(tracking_uri: str | None = None) -> str:
 
 
 def experiment_id(name: str) -> str:
-    """The experiment of a workflow, created on first use (artefacts in ./mlruns for a local store)."""
+    """The experiment of a workflow, created on first use (MLflow's default artefact root: ./mlruns)."""
     existing = mlflow.get_experiment_by_name(name)
-    if existing is not None:
-        return existing.experiment_id
-    location = None
-    if mlflow.get_tracking_uri().startswith("sqlite:"):
-        location = (Path.cwd() / ARTIFACT_ROOT).resolve().as_uri()
-    return mlflow.create_experiment(name, artifact_location=location)
+    return existing.experiment_id if existing is not None else mlflow.create_experiment(name)
 
 
 def flatten(values: Any, prefix: str = "") -> dict[str, str]:

@@ -236,3 +236,18 @@ def test_a_stage_reruns_inside_an_existing_workflow_run(smoke):
         bad = lever_flow(cwd, *args)
         lines = [line for line in bad.stderr.splitlines() if line.strip()]
         assert bad.returncode == 2 and len(lines) == 1 and message in lines[0], bad.stderr
+
+
+def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(tmp_path):
+    result = lever_flow(tmp_path, "run", str(SMOKE))
+    assert result.returncode == 0, result.stderr[-2000:]
+    run_id = result.stdout.strip().splitlines()[-1].split()[-1]
+    for checkpoint in tmp_path.glob("mlruns/*/*/artifacts/checkpoint/agent.pt"):
+        checkpoint.unlink()
+    before = len(runs_of(tmp_path))
+    bad = lever_flow(tmp_path, "stage", "finetune", "--run-id", run_id)
+    lines = [line for line in bad.stderr.splitlines() if line.strip()]
+    assert bad.returncode == 2 and len(lines) == 1 and "has no checkpoint/agent.pt artefact" in lines[0], (
+        bad.stderr
+    )
+    assert len(runs_of(tmp_path)) == before

@@ -132,6 +132,13 @@ def run_workflow(
                     f"stage {only!r} needs {missing[0]!r}, which has no finished run in "
                     f"workflow run {resume_run_id}"
                 )
+        from lever_flow.workflow.train_stage import check_upstream
+
+        to_run = [only] if only is not None else [name for name in order if name not in done]
+        for name in to_run:  # the artefacts these stages will start from must be there
+            for need in workflow.stages[name].needs:
+                if need in done and workflow.stages[need].kind == "train":
+                    check_upstream(done[need])
     experiment_id = tracking.experiment_id(workflow.name)
     code = tracking.code_version()
     outcomes: dict[str, StageOutcome] = {}

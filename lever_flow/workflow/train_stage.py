@@ -32,6 +32,17 @@ def _env_class(backend: str):
     return LeverPyBulletEnv
 
 
+def check_upstream(run_id: str) -> None:
+    """Refuse, before any run starts, an upstream train run without its checkpoint."""
+    from lever_flow.workflow.loader import WorkflowError
+
+    logged = [
+        a.path for a in mlflow.MlflowClient().list_artifacts(run_id, Path(CHECKPOINT).parent.as_posix())
+    ]
+    if CHECKPOINT not in logged:
+        raise WorkflowError(f"upstream run {run_id} has no {CHECKPOINT} artefact to start from")
+
+
 def run_train_stage(params: TrainParams, upstream_run_id: str | None) -> dict[str, float]:
     """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model."""
     config = params.agent
