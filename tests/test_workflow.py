@@ -93,11 +93,12 @@ def test_the_finetune_stage_starts_from_the_pretrain_policy(smoke):
     assert finetune.data.params["finetune.agent.lr_actor"] == "0.0008"
 
 
-def test_the_logged_policy_loads_and_maps_the_state_to_actions(smoke):
+def test_the_logged_policy_loads_and_maps_the_state_to_actions(smoke, monkeypatch):
     import mlflow
     import torch
 
     cwd, run_id, _ = smoke
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{cwd / 'mlflow.db'}")  # restored afterwards
     mlflow.set_tracking_uri(f"sqlite:///{cwd / 'mlflow.db'}")
     pretrain = next(r for r in runs_of(cwd) if r.data.tags.get("lever_flow.stage") == "pretrain")
     models = mlflow.search_logged_models(experiment_ids=[pretrain.info.experiment_id], output_format="list")
@@ -242,7 +243,9 @@ def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(tmp_path):
     result = lever_flow(tmp_path, "run", str(SMOKE))
     assert result.returncode == 0, result.stderr[-2000:]
     run_id = result.stdout.strip().splitlines()[-1].split()[-1]
-    for checkpoint in tmp_path.glob("mlruns/*/*/artifacts/checkpoint/agent.pt"):
+    checkpoints = list(tmp_path.glob("mlruns/*/*/artifacts/checkpoint/agent.pt"))
+    assert len(checkpoints) == 2, [r.info.artifact_uri for r in runs_of(tmp_path)]
+    for checkpoint in checkpoints:
         checkpoint.unlink()
     before = len(runs_of(tmp_path))
     bad = lever_flow(tmp_path, "stage", "finetune", "--run-id", run_id)
