@@ -1,5 +1,6 @@
 """Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,9 +13,20 @@ SMOKE = ROOT / "workflows" / "smoke.yaml"
 BIN = Path(sys.executable).parent
 
 
+def clean_env() -> dict[str, str]:
+    """This process's environment without MLflow's variables: the CLI then uses the store in its cwd."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+
+
 def lever_flow(cwd: Path, *args: str):
+    """The CLI as a user runs it, in ``cwd``, on the default store there."""
     return subprocess.run(
-        [str(BIN / "lever-flow"), *args], cwd=cwd, capture_output=True, text=True, timeout=600
+        [str(BIN / "lever-flow"), *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=clean_env(),
     )
 
 
@@ -254,3 +266,36 @@ def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(tmp_path):
         bad.stderr
     )
     assert len(runs_of(tmp_path)) == before
+
+
+def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
+    import socket
+    import time
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen(
+        [str(BIN / "lever-flow"), "ui", "--port", str(port)],
+        cwd=tmp_path,
+        env=clean_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as response:
+                    assert response.status == 200
+                    break
+            except OSError:
+                time.sleep(0.5)
+        else:
+            pytest.fail("the MLflow UI did not come up within 60 s")
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert (tmp_path / "mlflow.db").exists()
