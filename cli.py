@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from envs import BACKENDS
+
 app = typer.Typer(
     help="lever-flow: the lever study (DDPG + HER, PyBullet -> MuJoCo -> real arm, SHAP) as a tracked "
     "experiment.",
@@ -22,9 +24,7 @@ class Start(StrEnum):
     grasp = "grasp"
 
 
-class Backend(StrEnum):
-    pybullet = "pybullet"
-    mujoco = "mujoco"
+Backend = StrEnum("Backend", {name: name for name in BACKENDS})  # the simulators envs/ offers
 
 
 @app.callback()
@@ -46,6 +46,7 @@ def oracle(
     gui: Annotated[bool, typer.Option(help="Show the simulator's window (needs a display).")] = False,
 ) -> None:
     """Roll out the scripted oracle and print each episode's final lever-angle error."""
+    from envs import env_class
     from envs.oracle import OracleController, rollout
     from envs.randomization import DynamicsRandomization
     from envs.task import TaskConfig
@@ -53,11 +54,7 @@ def oracle(
     if randomize and backend is not Backend.mujoco:
         raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
     config = TaskConfig(randomization=DynamicsRandomization(enabled=randomize))
-    if backend is Backend.mujoco:
-        from envs.mujoco_sim import LeverMuJoCoEnv as Env
-    else:
-        from envs.pybullet_sim import LeverPyBulletEnv as Env
-    env = Env(config, render_mode="human" if gui else None)
+    env = env_class(backend.value)(config, render_mode="human" if gui else None)
     controller = OracleController(env.config)
     threshold = env.config.success_threshold
     typer.echo(f"{'episode':>7} {'seed':>5} {'start':>7} {'goal':>7} {'error':>7}  result")
@@ -103,6 +100,7 @@ def train(
     import functools
     from pathlib import Path
 
+    from envs import env_class
     from envs.randomization import DynamicsRandomization
     from envs.task import TaskConfig
     from lever_flow.agent.config import AgentConfig
@@ -120,10 +118,6 @@ def train(
         grasp_start_probability=config.grasp_start_probability,
         randomization=DynamicsRandomization(enabled=randomize),
     )
-    if backend is Backend.mujoco:
-        from envs.mujoco_sim import LeverMuJoCoEnv as Env
-    else:
-        from envs.pybullet_sim import LeverPyBulletEnv as Env
     agent = Agent.load(checkpoint) if resume else None
 
     def report(metrics, agent):
@@ -134,7 +128,9 @@ def train(
             f"{metrics.env_steps_per_s:.0f} steps/s  {metrics.updates_per_s:.0f} updates/s"
         )
 
-    result = run_training(functools.partial(Env, task), config, agent=agent, on_epoch=report)
+    result = run_training(
+        functools.partial(env_class(backend.value), task), config, agent=agent, on_epoch=report
+    )
     typer.echo(f"final test success {result.success_rate:.2f}; checkpoint {checkpoint}")
 
 

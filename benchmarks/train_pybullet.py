@@ -25,9 +25,7 @@ from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.networks import Actor, Critic
-from lever_flow.agent.train import evaluate, train
-
-HELD_OUT_SEED = 5_000_000  # held-out evaluation seeds: used by no training or test episode
+from lever_flow.agent.train import HELD_OUT_SEED, evaluate, train
 
 
 def bare_update_seconds(config: AgentConfig, repeats: int = 100) -> float:

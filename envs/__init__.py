@@ -18,3 +18,19 @@ gymnasium.register(
     entry_point="envs.mujoco_sim:LeverMuJoCoEnv",
     max_episode_steps=TaskConfig.horizon,
 )
+
+
+BACKENDS = ("pybullet", "mujoco")
+
+
+def env_class(backend: str):
+    """The env class of a simulator back-end, imported on demand (each pulls in its engine)."""
+    if backend == "pybullet":
+        from envs.pybullet_sim import LeverPyBulletEnv
+
+        return LeverPyBulletEnv
+    if backend == "mujoco":
+        from envs.mujoco_sim import LeverMuJoCoEnv
+
+        return LeverMuJoCoEnv
+    raise ValueError(f"backend={backend!r} is not one of {', '.join(BACKENDS)}")

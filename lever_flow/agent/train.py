@@ -4,6 +4,7 @@ deterministic test episodes. Library pieces are TorchRL's: ``Collector``, storag
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 import random
@@ -33,6 +34,7 @@ logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 EnvFactory = Callable[[], gym.Env]
 TEST_SEED_OFFSET = 1_000_000  # test episodes use seeds no training episode uses
+HELD_OUT_SEED = 5_000_000  # final held-out evaluations: seeds no training or test episode uses
 
 
 @dataclass
@@ -118,8 +120,6 @@ class Agent:
 
     def state_policy(self) -> StatePolicy:
         """The policy artefact: 20-dim state -> 4-dim action, an independent copy."""
-        import copy
-
         return StatePolicy(copy.deepcopy(self.policy), self.observation_size).eval()
 
     def normalize(self, batch: TensorDictBase) -> TensorDictBase:

@@ -13,23 +13,13 @@ import torch
 from mlflow.models import ModelSignature
 from mlflow.types import Schema, TensorSpec
 
+from envs import env_class
 from envs.task import ACTION_SIZE, STATE_SIZE
 from lever_flow import tracking
-from lever_flow.agent.train import Agent, EpochMetrics, evaluate, train
+from lever_flow.agent.train import HELD_OUT_SEED, Agent, EpochMetrics, evaluate, train
 from lever_flow.workflow.schema import TrainParams
 
 CHECKPOINT = "checkpoint/agent.pt"  # artefact path of a train stage's checkpoint
-HELD_OUT_SEED = 5_000_000  # eval/success_rate seeds: used by no training or test episode
-
-
-def _env_class(backend: str):
-    if backend == "mujoco":
-        from envs.mujoco_sim import LeverMuJoCoEnv
-
-        return LeverMuJoCoEnv
-    from envs.pybullet_sim import LeverPyBulletEnv
-
-    return LeverPyBulletEnv
 
 
 def check_upstream(run_id: str) -> None:
@@ -47,7 +37,7 @@ def run_train_stage(params: TrainParams, upstream_run_id: str | None) -> dict[st
     """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model."""
     config = params.agent
     task = dataclasses.replace(params.task, grasp_start_probability=config.grasp_start_probability)
-    make_env = functools.partial(_env_class(params.backend), task)
+    make_env = functools.partial(env_class(params.backend), task)
     with tempfile.TemporaryDirectory() as workdir:
         agent = None
         if upstream_run_id is not None:  # fine-tune: start from the upstream stage's policy and critic
