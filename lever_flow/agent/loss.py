@@ -9,6 +9,8 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import DDPGLoss, TD3Loss
 from torchrl.objectives.value import TD0Estimator
 
+from lever_flow.agent.config import AgentConfig
+
 
 class ClippedTD0Estimator(TD0Estimator):
     """r + gamma Q'(s', a'), clipped to ``target_clip``: returns of a -1/0 reward lie in [-1/(1-gamma), 0]."""
@@ -24,8 +26,10 @@ class ClippedTD0Estimator(TD0Estimator):
         return estimate.clamp(*self.target_clip)
 
 
-def _clipped_estimator(loss, value_network, gamma: float, target_clip: tuple[float, float]) -> None:
-    estimator = ClippedTD0Estimator(gamma=gamma, value_network=value_network, target_clip=target_clip)
+def _clipped_estimator(loss, value_network, config: AgentConfig) -> None:
+    estimator = ClippedTD0Estimator(
+        gamma=config.gamma, value_network=value_network, target_clip=config.target_clip
+    )
     keys = loss.tensor_keys
     estimator.set_keys(
         value=keys.state_action_value, reward=keys.reward, done=keys.done, terminated=keys.terminated
@@ -39,18 +43,10 @@ class HERDDPGLoss(DDPGLoss):
 
     value_loss_key = "loss_value"
 
-    def __init__(
-        self,
-        actor: TensorDictModule,
-        critic: TensorDictModule,
-        *,
-        gamma: float,
-        action_l2: float,
-        target_clip: tuple[float, float],
-    ):
+    def __init__(self, actor: TensorDictModule, critic: TensorDictModule, config: AgentConfig):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
-        _clipped_estimator(self, self.actor_critic, gamma, target_clip)
-        self.action_l2 = action_l2
+        _clipped_estimator(self, self.actor_critic, config)
+        self.action_l2 = config.action_l2
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         acting = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
@@ -81,27 +77,17 @@ class HERTD3Loss(TD3Loss):
 
     value_loss_key = "loss_qvalue"
 
-    def __init__(
-        self,
-        actor: TensorDictModule,
-        critic: TensorDictModule,
-        *,
-        gamma: float,
-        action_l2: float,
-        target_clip: tuple[float, float],
-        policy_noise: float,
-        noise_clip: float,
-    ):
+    def __init__(self, actor: TensorDictModule, critic: TensorDictModule, config: AgentConfig):
         super().__init__(
             actor,
             critic,
             bounds=(-1.0, 1.0),
-            policy_noise=policy_noise,
-            noise_clip=noise_clip,
+            policy_noise=config.td3_policy_noise,
+            noise_clip=config.td3_noise_clip,
             loss_function="l2",
         )
-        _clipped_estimator(self, None, gamma, target_clip)
-        self.action_l2 = action_l2
+        _clipped_estimator(self, None, config)
+        self.action_l2 = config.action_l2
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         acting = tensordict.select(*self.actor_network.in_keys, strict=False)

@@ -91,18 +91,11 @@ class Agent:
         critic_module = TensorDictModule(
             self.critic, in_keys=["observation", "desired_goal", "action"], out_keys=["state_action_value"]
         )
-        terms = {"gamma": config.gamma, "action_l2": config.action_l2, "target_clip": config.target_clip}
         if config.algorithm == "td3":
-            self.loss = HERTD3Loss(
-                actor_module,
-                critic_module,
-                policy_noise=config.td3_policy_noise,
-                noise_clip=config.td3_noise_clip,
-                **terms,
-            )
+            self.loss = HERTD3Loss(actor_module, critic_module, config)
             critic_params = self.loss.qvalue_network_params
         else:
-            self.loss = HERDDPGLoss(actor_module, critic_module, **terms)
+            self.loss = HERDDPGLoss(actor_module, critic_module, config)
             critic_params = self.loss.value_network_params
         self.target_updater = SoftUpdate(self.loss, eps=config.polyak)
         self.actor_optimizer = torch.optim.Adam(
