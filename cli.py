@@ -121,7 +121,7 @@ def train(
     agent = Agent.load(checkpoint) if resume else None
 
     def report(metrics, agent):
-        agent.save(checkpoint)
+        agent.save(checkpoint, include_replay=True)  # with the buffer, --resume continues exactly
         typer.echo(
             f"epoch {metrics.epoch:>3}  success {metrics.success_rate:.2f}  "
             f"critic {metrics.critic_loss:.4f}  q {metrics.q_mean:+.2f}  "
