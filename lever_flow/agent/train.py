@@ -103,7 +103,8 @@ class Agent:
         )
         self.critic_optimizer = torch.optim.Adam(critic_params.values(True, True), config.lr_critic)
         self.replay_generator = torch.Generator().manual_seed(config.seed)
-        self.replay: HindsightReplayBuffer | None = None
+        self.replay: HindsightReplayBuffer | None = None  # made by train(), which knows the env's reward
+        self.saved_episodes: TensorDictBase | None = None  # a checkpoint's replay, until train() refills
         self.epoch = self.env_steps = self.updates = self.episodes = 0
 
     @property
@@ -151,10 +152,13 @@ class Agent:
         optimisers at ``config``'s learning rates, an empty replay buffer and its own counters."""
         state = torch.load(path, weights_only=False)
         agent = cls(config, *state["sizes"])
-        agent.loss.load_state_dict(state["loss"])
-        agent.observation_normalizer.load_state_dict(state["observation_normalizer"])
-        agent.goal_normalizer.load_state_dict(state["goal_normalizer"])
+        agent._load_policy_and_critic(state)
         return agent
+
+    def _load_policy_and_critic(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])  # actor, critic and their targets
+        self.observation_normalizer.load_state_dict(state["observation_normalizer"])
+        self.goal_normalizer.load_state_dict(state["goal_normalizer"])
 
     # --- checkpoints -------------------------------------------------------------------------------
 
@@ -185,9 +189,7 @@ class Agent:
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.observation_normalizer.load_state_dict(state["observation_normalizer"])
-        self.goal_normalizer.load_state_dict(state["goal_normalizer"])
+        self._load_policy_and_critic(state)
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
         for name, value in state["counters"].items():
@@ -196,7 +198,7 @@ class Agent:
         self.replay_generator.set_state(state["rng"]["replay"])
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
-        self._stored_replay = state.get("replay")
+        self.saved_episodes = state.get("replay")
 
     def save(self, path: str | Path, include_replay: bool = False) -> None:
         torch.save(self.state_dict(include_replay), path)
@@ -311,9 +313,9 @@ def train(
         agent = make_agent(test_env, config)
     if agent.replay is None:
         agent.replay = make_replay(agent, test_env)
-        stored = getattr(agent, "_stored_replay", None)
-        if stored is not None:
-            agent.replay.extend(stored)
+        if agent.saved_episodes is not None:
+            agent.replay.extend(agent.saved_episodes)
+            agent.saved_episodes = None
     rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
     collector = make_collector(make_env, agent)
     batches = iter(collector)
