@@ -44,6 +44,16 @@ STATE_NAMES = (
 )
 ACTION_NAMES = ("delta_joint2", "delta_joint3", "delta_joint4", "gripper")
 START_KINDS = ("home", "grasp")
+# The paper's five test episodes (Table "Initial situations"): its |start - goal| gaps exactly, from home,
+# with lever positions near to far across our range (the paper's lever stood further from its arm, so
+# the initial end-effector-to-handle distances are ours: 0.07-0.17 m, largest in episodes 1 and 5 as there).
+PAPER_TEST_EPISODES = (
+    {"start": "home", "lever_angle": 0.6, "goal": -0.61719255, "lever_position": (0.2484, 0.0766)},
+    {"start": "home", "lever_angle": 0.75, "goal": -0.81957698, "lever_position": (0.1862, -0.0377)},
+    {"start": "home", "lever_angle": -0.5, "goal": 0.53069065, "lever_position": (0.1791, 0.0180)},
+    {"start": "home", "lever_angle": 0.2, "goal": -0.24181838, "lever_position": (0.1934, -0.0818)},
+    {"start": "home", "lever_angle": 0.55, "goal": -0.59932491, "lever_position": (0.2422, 0.0618)},
+)
 RESET_OPTIONS = ("start", "lever_angle", "goal", "lever_position")
 
 

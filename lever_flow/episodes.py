@@ -1,0 +1,145 @@
+"""One episode as data: what the policy saw and did at every step, saved and loaded as ``.npz``.
+
+Evaluation, deployment, the Rerun recordings and the explain stage all read and write this one format.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from envs.lever_env import LeverEnv
+from envs.task import ACTION_NAMES, STATE_NAMES, handle_position
+
+LEVER_ANGLE = STATE_NAMES.index("lever_angle")
+GOAL_ANGLE = STATE_NAMES.index("goal_angle")
+LEVER_BASE = slice(STATE_NAMES.index("lever_x"), STATE_NAMES.index("lever_z") + 1)
+EE_MINUS_LEVER = slice(STATE_NAMES.index("ee_minus_lever_x"), STATE_NAMES.index("ee_minus_lever_z") + 1)
+
+
+@dataclass
+class EpisodeRecord:
+    """Per-step arrays of one episode. ``states[t]`` is the 20-dim state (SPEC §1) the policy saw before
+    ``actions[t]``; ``states[-1]`` is the final state, so there is one more state than actions."""
+
+    states: np.ndarray  # (T + 1, 20) float32
+    actions: np.ndarray  # (T, 4) float32, as the policy output them (before clipping and scaling)
+    rewards: np.ndarray  # (T,) float32
+    end_effector: np.ndarray  # (T + 1, 3) end-effector position in the robot base frame, m
+    times: np.ndarray  # (T + 1,) s since the episode started (wall clock on hardware)
+    options: dict = field(default_factory=dict)  # the reset options that fixed the initial conditions
+    threshold: float = 0.025  # rad: the task's success threshold
+
+    @property
+    def errors(self) -> np.ndarray:
+        """|lever angle - goal| at every state, rad."""
+        return np.abs(self.states[:, LEVER_ANGLE] - self.states[:, GOAL_ANGLE])
+
+    @property
+    def final_error(self) -> float:
+        return float(self.errors[-1])
+
+    @property
+    def success(self) -> bool:
+        """The task's success: within the threshold at the episode's last step."""
+        return self.final_error < self.threshold
+
+    @property
+    def initial_conditions(self) -> dict[str, float]:
+        """The paper's table: |theta_start - theta_goal| and the end effector's distance to the lever's
+        handle at the start."""
+        start = self.states[0]
+        lever = start[LEVER_BASE].astype(float)
+        handle = handle_position(lever, math.atan2(lever[1], lever[0]), float(start[LEVER_ANGLE]))
+        return {
+            "start_goal_gap": float(abs(start[LEVER_ANGLE] - start[GOAL_ANGLE])),
+            "ee_lever_distance": float(np.linalg.norm(self.end_effector[0] - handle)),
+        }
+
+    def save(self, path: str | Path) -> None:
+        np.savez_compressed(
+            path,
+            states=self.states,
+            actions=self.actions,
+            rewards=self.rewards,
+            end_effector=self.end_effector,
+            times=self.times,
+            options=json.dumps(_jsonable(self.options)),
+            threshold=self.threshold,
+            state_names=np.array(STATE_NAMES),
+            action_names=np.array(ACTION_NAMES),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> EpisodeRecord:
+        with np.load(path) as data:
+            return cls(
+                states=data["states"],
+                actions=data["actions"],
+                rewards=data["rewards"],
+                end_effector=data["end_effector"],
+                times=data["times"],
+                options=json.loads(str(data["options"])),
+                threshold=float(data["threshold"]),
+            )
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def run_episode(
+    env: LeverEnv, policy: torch.nn.Module, *, seed: int | None = None, options: dict | None = None
+) -> EpisodeRecord:
+    """Run ``policy`` (20-dim state -> 4-dim action, e.g. ``StatePolicy``) for one whole episode."""
+    obs, info = env.reset(seed=seed, options=options)
+    states, actions, rewards, end_effector, times = [], [], [], [], []
+    start = time.perf_counter()
+
+    def observe(obs) -> None:
+        states.append(np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32))
+        end_effector.append(states[-1][EE_MINUS_LEVER] + states[-1][LEVER_BASE])
+        times.append(time.perf_counter() - start)
+
+    observe(obs)
+    done = False
+    while not done:
+        with torch.no_grad():
+            action = policy(torch.as_tensor(states[-1]).unsqueeze(0))[0].numpy()
+        obs, reward, terminated, truncated, info = env.step(action)
+        actions.append(action.astype(np.float32))
+        rewards.append(reward)
+        observe(obs)
+        done = terminated or truncated
+    return EpisodeRecord(
+        states=np.stack(states),
+        actions=np.stack(actions),
+        rewards=np.asarray(rewards, dtype=np.float32),
+        end_effector=np.stack(end_effector).astype(np.float32),
+        times=np.asarray(times),
+        options={**(options or {}), **({"seed": seed} if seed is not None else {})},
+        threshold=env.config.success_threshold,
+    )
+
+
+def summary(records: list[EpisodeRecord]) -> dict[str, float]:
+    """Success rate and final-error statistics over ``records``."""
+    errors = np.array([r.final_error for r in records])
+    return {
+        "success_rate": float(np.mean([r.success for r in records])),
+        "final_error_mean": float(errors.mean()),
+        "final_error_median": float(np.median(errors)),
+        "final_error_max": float(errors.max()),
+    }

@@ -1,0 +1,61 @@
+"""Episode records: what the policy saw and did, saved, logged to MLflow and read back unchanged."""
+
+import mlflow
+import numpy as np
+import pytest
+import torch
+
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.task import PAPER_TEST_EPISODES, STATE_SIZE
+from lever_flow.episodes import EpisodeRecord, run_episode, summary
+from lever_flow.review import load_episodes, log_episodes
+
+
+class ConstantPolicy(torch.nn.Module):
+    def __init__(self, action):
+        super().__init__()
+        self.action = torch.tensor(action, dtype=torch.float32)
+
+    def forward(self, state):
+        assert state.shape[-1] == STATE_SIZE
+        return self.action.expand(state.shape[0], -1)
+
+
+@pytest.fixture(scope="module")
+def records():
+    env = LeverMuJoCoEnv()
+    yield [run_episode(env, ConstantPolicy([0.3, 0.0, 0.0, 1.0]), options=o) for o in PAPER_TEST_EPISODES[:2]]
+    env.close()
+
+
+def test_a_record_holds_every_step_and_the_paper_initial_conditions(records):
+    record = records[0]
+    horizon = 100
+    assert record.states.shape == (horizon + 1, STATE_SIZE) and record.actions.shape == (horizon, 4)
+    assert np.allclose(record.actions, [0.3, 0.0, 0.0, 1.0])
+    assert record.initial_conditions["start_goal_gap"] == pytest.approx(1.21719255, abs=1e-6)
+    assert record.states[0, 18] == pytest.approx(PAPER_TEST_EPISODES[0]["lever_angle"], abs=1e-3)
+    assert np.all(np.diff(record.times) > 0)
+    # rewards follow the errors they were given for: 0 inside the threshold after the step, else -1
+    assert np.array_equal(record.rewards == 0, record.errors[1:] < record.threshold)
+
+
+def test_records_survive_saving_and_mlflow(records, tmp_path):
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    experiment = mlflow.create_experiment("t", artifact_location=str(tmp_path / "mlruns"))
+    with mlflow.start_run(experiment_id=experiment) as run:
+        metrics = log_episodes(records, "test_episodes")
+    assert metrics == summary(records) and metrics["success_rate"] == 0.0
+    loaded = load_episodes(run.info.run_id, "test_episodes")
+    assert len(loaded) == 2
+    for i, (a, b) in enumerate(zip(records, loaded)):
+        assert np.array_equal(a.states, b.states) and np.array_equal(a.actions, b.actions)
+        assert b.options["goal"] == PAPER_TEST_EPISODES[i]["goal"]
+    artefacts = {a.path for a in mlflow.MlflowClient().list_artifacts(run.info.run_id, "test_episodes")}
+    assert {"test_episodes/steps.csv", "test_episodes/episodes.json"} <= artefacts
+
+
+def test_a_record_round_trips_through_npz(records, tmp_path):
+    records[1].save(tmp_path / "e.npz")
+    loaded = EpisodeRecord.load(tmp_path / "e.npz")
+    assert loaded.final_error == records[1].final_error and loaded.success == records[1].success
