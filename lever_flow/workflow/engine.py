@@ -14,9 +14,9 @@ import yaml
 from mlflow.entities import RunStatus
 
 from lever_flow import tracking
+from lever_flow.workflow.kinds import KINDS, StageRunner, Upstream
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError
 
-HARDWARE_KINDS = {"deploy"}  # always run: the world is not a cache
 WORKFLOW_ARTEFACT = "workflow.yaml"  # the resolved workflow, logged on the workflow run
 
 
@@ -63,12 +63,24 @@ def _cached_run(experiment_id: str, stage: str, config_hash: str) -> str | None:
     return runs[0].info.run_id if runs else None
 
 
-def _stage_runner(kind: str) -> Callable:
-    if kind == "train":
-        from lever_flow.workflow.train_stage import run_train_stage
+def _stage_runner(kind: str) -> StageRunner:
+    if kind not in KINDS:
+        raise WorkflowError(f"stage kind {kind!r} is not available yet (its issue has not landed)")
+    return KINDS[kind].load_runner()
 
-        return run_train_stage
-    raise WorkflowError(f"stage kind {kind!r} is not available yet (its issue has not landed)")
+
+def check_output(upstream: Upstream) -> None:
+    """Refuse, before any run starts, a finished upstream run without the artefact its kind hands on."""
+    output = KINDS[upstream.kind].output
+    if output is None:
+        return
+    logged = {
+        a.path for a in mlflow.MlflowClient().list_artifacts(upstream.run_id, Path(output).parent.as_posix())
+    }
+    if output not in logged:
+        raise WorkflowError(
+            f"upstream stage {upstream.stage!r} (run {upstream.run_id}) has no {output} artefact to use"
+        )
 
 
 def _finished_stages(parent_run_id: str) -> dict[str, str]:
@@ -132,13 +144,11 @@ def run_workflow(
                     f"stage {only!r} needs {missing[0]!r}, which has no finished run in "
                     f"workflow run {resume_run_id}"
                 )
-        from lever_flow.workflow.train_stage import check_upstream
-
         to_run = [only] if only is not None else [name for name in order if name not in done]
         for name in to_run:  # the artefacts these stages will start from must be there
             for need in workflow.stages[name].needs:
-                if need in done and workflow.stages[need].kind == "train":
-                    check_upstream(done[need])
+                if need in done:
+                    check_output(Upstream(need, workflow.stages[need].kind, done[need]))
     experiment_id = tracking.experiment_id(workflow.name)
     code = tracking.code_version()
     outcomes: dict[str, StageOutcome] = {}
@@ -176,18 +186,16 @@ def run_workflow(
                 tracking.tag("config_hash"): hashes[name],
                 "mlflow.source.git.commit": code,
             }
-            upstream = next(
-                (outcomes[n].run_id for n in stage.needs if workflow.stages[n].kind == "train"), None
-            )
+            upstream = [Upstream(n, workflow.stages[n].kind, outcomes[n].run_id) for n in stage.needs]
             cached = None
-            if name not in force and name != only and stage.kind not in HARDWARE_KINDS:
+            if name not in force and name != only and not KINDS[stage.kind].hardware:
                 cached = _cached_run(experiment_id, name, hashes[name])
             with mlflow.start_run(
                 experiment_id=experiment_id, run_name=name, nested=True, tags=tags
             ) as child:
                 mlflow.log_params(tracking.flatten(_plain(params), name))
-                if upstream is not None:
-                    mlflow.set_tag(tracking.tag("upstream"), upstream)
+                for need in upstream:  # lineage: which run each input came from
+                    mlflow.set_tag(tracking.tag(f"upstream.{need.stage}"), need.run_id)
                 if cached is not None:
                     mlflow.set_tag(tracking.tag("cached_from"), cached)
                     echo(f"{name}: cached (run {cached})")

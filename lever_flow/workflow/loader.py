@@ -10,7 +10,8 @@ from typing import Any
 import pydantic
 import yaml
 
-from lever_flow.workflow.schema import TrainParams, Workflow
+from lever_flow.workflow.kinds import KINDS
+from lever_flow.workflow.schema import Workflow
 
 Key = tuple[str, ...]
 
@@ -23,7 +24,7 @@ class WorkflowError(Exception):
 class LoadedWorkflow:
     path: Path
     workflow: Workflow
-    params: dict[str, Any]  # stage -> validated params (TrainParams for train stages)
+    params: dict[str, Any]  # stage -> params validated by its kind (``kinds.KINDS``)
     document: dict  # the resolved YAML document, overrides applied
 
     def stage_params(self, name: str) -> Any:
@@ -106,9 +107,10 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         raise _error(path, lines, (), error) from None
     params: dict[str, Any] = {}
     for name, stage in workflow.stages.items():
-        if stage.kind == "train":
+        kind = KINDS.get(stage.kind)
+        if kind is not None:
             try:
-                params[name] = TrainParams.model_validate(stage.params)
+                params[name] = kind.params.model_validate(stage.params)
             except pydantic.ValidationError as error:
                 raise _error(path, lines, ("stages", name, "params"), error) from None
         else:

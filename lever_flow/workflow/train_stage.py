@@ -17,35 +17,26 @@ from envs import env_class
 from envs.task import ACTION_SIZE, STATE_SIZE
 from lever_flow import tracking
 from lever_flow.agent.train import HELD_OUT_SEED, Agent, EpochMetrics, evaluate, train
+from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
 from lever_flow.workflow.schema import TrainParams
 
-CHECKPOINT = "checkpoint/agent.pt"  # artefact path of a train stage's checkpoint
+CHECKPOINT = KINDS["train"].output  # artefact path of a train stage's checkpoint
 
 
-def check_upstream(run_id: str) -> None:
-    """Refuse, before any run starts, an upstream train run without its checkpoint."""
-    from lever_flow.workflow.loader import WorkflowError
-
-    logged = [
-        a.path for a in mlflow.MlflowClient().list_artifacts(run_id, Path(CHECKPOINT).parent.as_posix())
-    ]
-    if CHECKPOINT not in logged:
-        raise WorkflowError(f"upstream run {run_id} has no {CHECKPOINT} artefact to start from")
-
-
-def run_train_stage(params: TrainParams, upstream_run_id: str | None) -> dict[str, float]:
+def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, float]:
     """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model."""
     config = params.agent
     task = dataclasses.replace(params.task, grasp_start_probability=config.grasp_start_probability)
     make_env = functools.partial(env_class(params.backend), task)
     with tempfile.TemporaryDirectory() as workdir:
         agent = None
-        if upstream_run_id is not None:  # fine-tune: start from the upstream stage's policy and critic
+        start_from = upstream_of_kind(upstream, "train")
+        if start_from is not None:  # fine-tune: start from the upstream stage's policy and critic
             checkpoint = mlflow.artifacts.download_artifacts(
-                run_id=upstream_run_id, artifact_path=CHECKPOINT, dst_path=workdir
+                run_id=start_from.run_id, artifact_path=CHECKPOINT, dst_path=workdir
             )
             agent = Agent.fine_tune_from(checkpoint, config)
-            mlflow.set_tag(tracking.tag("init_from"), upstream_run_id)
+            mlflow.set_tag(tracking.tag("init_from"), start_from.run_id)
         path = Path(workdir) / "agent.pt"
 
         def log_epoch(metrics: EpochMetrics, agent: Agent) -> None:

@@ -1,0 +1,49 @@
+"""The stage kinds a workflow can use: what parameters each takes, what runs it, what it hands downstream.
+
+Adding a kind is one entry here (its runner is imported only when a stage of that kind runs).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pydantic import BaseModel
+
+from lever_flow.workflow.schema import TrainParams
+
+
+@dataclass(frozen=True)
+class Upstream:
+    """A finished stage a stage needs: its name and kind, and the MLflow run holding its results."""
+
+    stage: str
+    kind: str
+    run_id: str
+
+
+# runner(params, upstream) runs inside the stage's active MLflow run and returns its headline metrics
+StageRunner = Callable[[BaseModel, list[Upstream]], dict[str, float]]
+
+
+@dataclass(frozen=True)
+class StageKind:
+    params: type[BaseModel]  # the stage's ``params:`` are validated against this
+    runner: str  # "module:function" of the StageRunner
+    output: str | None = None  # artefact every finished run of this kind holds for downstream stages
+    hardware: bool = False  # always runs, never cached: the world is not a cache
+
+    def load_runner(self) -> StageRunner:
+        module, function = self.runner.split(":")
+        return getattr(importlib.import_module(module), function)
+
+
+KINDS: dict[str, StageKind] = {
+    "train": StageKind(TrainParams, "lever_flow.workflow.train_stage:run_train_stage", "checkpoint/agent.pt"),
+}
+
+
+def upstream_of_kind(upstream: list[Upstream], kind: str) -> Upstream | None:
+    """The first needed stage of ``kind`` (needs are in the order the workflow file lists them)."""
+    return next((u for u in upstream if u.kind == kind), None)
