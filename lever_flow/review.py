@@ -17,8 +17,21 @@ from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.episodes import EpisodeRecord, summary
 
 
+# where stages log their reviewed episodes: a train stage's evaluation, a deploy stage's episodes
+TEST_EPISODES_DIR = "test_episodes"
+DEPLOY_EPISODES_DIR = "episodes"
+RERUN_APP_ID = "lever-flow"
+STEP_TIMELINE = "step"  # the Rerun timeline every per-step value is logged on
+
+
 def episode_file(index: int) -> str:
     return f"episode_{index}.npz"
+
+
+def recording_id(run_id: str, artifact_dir: str, index: int) -> str:
+    """The Rerun recording id of an episode: recordings with the same id (the replay, its explanation)
+    open as one in the viewer."""
+    return f"{run_id}/{artifact_dir}/{index}"
 
 
 def log_episodes(records: list[EpisodeRecord], artifact_dir: str) -> dict[str, float]:
