@@ -16,7 +16,6 @@ import mlflow
 from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.episodes import EpisodeRecord, summary
 
-
 # where stages log their reviewed episodes: a train stage's evaluation, a deploy stage's episodes
 TEST_EPISODES_DIR = "test_episodes"
 DEPLOY_EPISODES_DIR = "episodes"

@@ -8,7 +8,7 @@ import torch
 from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.task import PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow.episodes import EpisodeRecord, run_episode, summary
-from lever_flow.review import load_episodes, log_episodes
+from lever_flow.review import TEST_EPISODES_DIR, load_episodes, log_episodes
 
 
 class ConstantPolicy(torch.nn.Module):
@@ -51,8 +51,8 @@ def test_records_survive_saving_and_mlflow(records, tmp_path):
     for i, (a, b) in enumerate(zip(records, loaded)):
         assert np.array_equal(a.states, b.states) and np.array_equal(a.actions, b.actions)
         assert b.options["goal"] == PAPER_TEST_EPISODES[i]["goal"]
-    artefacts = {a.path for a in mlflow.MlflowClient().list_artifacts(run.info.run_id, "test_episodes")}
-    assert {"test_episodes/steps.csv", "test_episodes/episodes.json"} <= artefacts
+    artefacts = {a.path for a in mlflow.MlflowClient().list_artifacts(run.info.run_id, TEST_EPISODES_DIR)}
+    assert {f"{TEST_EPISODES_DIR}/steps.csv", f"{TEST_EPISODES_DIR}/episodes.json"} <= artefacts
 
 
 def test_a_record_round_trips_through_npz(records, tmp_path):
