@@ -5,7 +5,6 @@ deterministic test episodes. Library pieces are TorchRL's: ``Collector``, storag
 from __future__ import annotations
 
 import copy
-import functools
 import logging
 import random
 import time
@@ -19,12 +18,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
-from torchrl.envs import GymWrapper, SerialEnv
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.exploration import ExploringPolicy
+from lever_flow.agent.goal_env_batch import GoalEnvBatch
 from lever_flow.agent.her import HindsightReplayBuffer, relabel
 from lever_flow.agent.loss import HERDDPGLoss, HERTD3Loss
 from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
@@ -230,11 +229,11 @@ def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
 
 
 def make_collector(make_env: EnvFactory, agent: Agent) -> Collector:
-    """TorchRL's collector over one env per episode of a cycle, stepped together (a ``SerialEnv``: the
+    """TorchRL's collector over one env per episode of a cycle, stepped together (``GoalEnvBatch``: the
     policy and the collector's bookkeeping run once per step for all of them), acting with the paper's
     exploration: the actor's action plus N(0, noise_eps), clipped, or with probability random_eps a
     uniform random action. Each env's row of a batch is its whole episode."""
-    envs = SerialEnv(agent.config.episodes_per_cycle, functools.partial(_torchrl_env, make_env))
+    envs = GoalEnvBatch(make_env, agent.config.episodes_per_cycle)
     exploring = TensorDictModule(
         ExploringPolicy(agent.policy, agent.config.noise_eps, agent.config.random_eps),
         in_keys=["observation", "desired_goal"],
@@ -248,10 +247,6 @@ def make_collector(make_env: EnvFactory, agent: Agent) -> Collector:
         reset_at_each_iter=True,  # every batch is whole episodes, starting at a reset
         auto_register_policy_transforms=False,
     )
-
-
-def _torchrl_env(make_env: EnvFactory) -> GymWrapper:
-    return GymWrapper(make_env())
 
 
 def make_replay(agent: Agent, env: gym.Env) -> HindsightReplayBuffer:
