@@ -216,6 +216,63 @@ def ui(
 
 
 @app.command()
+def emulate(
+    fault: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Inject a fault: lever-silent, servo-error:ID or servo-silent:ID, from the start or "
+            "@SECONDS after the torque first goes on (e.g. servo-error:13@2). Repeatable."
+        ),
+    ] = None,
+    adc_zero: Annotated[
+        float | None, typer.Option(help="Lever calibration: the reading at upright [default: the config's].")
+    ] = None,
+    rad_per_count: Annotated[
+        float | None, typer.Option(help="Lever calibration: rad per ADC count [default: the config's].")
+    ] = None,
+) -> None:
+    """Emulate the arm's servo bus and lever sensor on two pseudo-terminals, MuJoCo behind them.
+
+    Prints `dynamixel: <path>` and `lever: <path>` first, then torque changes and faults; serves until
+    Ctrl-C or SIGTERM.
+    """
+    import dataclasses
+    import signal
+
+    from envs.emulator.server import Emulator, Fault
+    from envs.hardware.robot import HardwareConfig
+
+    try:
+        faults = tuple(Fault.parse(text) for text in fault or ())
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--fault") from None
+
+    def say(line: str) -> None:
+        typer.echo(line)
+        sys.stdout.flush()
+
+    config = HardwareConfig()
+    config = dataclasses.replace(
+        config,
+        adc_zero=config.adc_zero if adc_zero is None else adc_zero,
+        rad_per_count=config.rad_per_count if rad_per_count is None else rad_per_count,
+    )
+    emulator = Emulator(config, faults, log=say)
+    signal.signal(signal.SIGTERM, lambda *_: emulator.stop())
+    try:
+        emulator.serve(
+            on_ready=lambda: (
+                say(f"dynamixel: {emulator.dynamixel_path}"),
+                say(f"lever: {emulator.lever_path}"),
+            )
+        )
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.close()
+
+
+@app.command()
 def runs(
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
     limit: Annotated[int, typer.Option(min=1, help="Most recent workflow runs to list.")] = 10,

@@ -62,12 +62,19 @@ class MuJoCoSim:
         m, d = self.model, self.data
         self._apply(dynamics or Dynamics())
         mujoco.mj_resetData(m, d)
-        m.body_pos[self._lever_base] = lever_position
-        m.body_quat[self._lever_base] = (math.cos(heading / 2), 0.0, 0.0, math.sin(heading / 2))
         positions = np.array([*arm_joints, gripper, gripper], dtype=float)
         d.qpos[self._qpos] = positions
-        d.qpos[self._lever_qpos] = lever_angle
         d.ctrl[:] = positions[:5]
+        self.place_lever(lever_position, heading, lever_angle)
+
+    def place_lever(self, lever_position, heading: float, lever_angle: float) -> None:
+        """Put the lever base at ``lever_position`` facing ``heading``, the stick at rest at ``lever_angle``
+        (the arm stays as it is)."""
+        m, d = self.model, self.data
+        m.body_pos[self._lever_base] = lever_position
+        m.body_quat[self._lever_base] = (math.cos(heading / 2), 0.0, 0.0, math.sin(heading / 2))
+        d.qpos[self._lever_qpos] = lever_angle
+        d.qvel[self._lever_dof] = 0.0
         mujoco.mj_forward(m, d)
 
     def _apply(self, dynamics: Dynamics) -> None:

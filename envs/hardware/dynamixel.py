@@ -1,0 +1,122 @@
+"""Our driver of the arm's servo bus over ROBOTIS's official ``dynamixel_sdk`` (Protocol 2.0).
+
+Ping, configure, one sync read of present velocity and position for all servos, one sync write of goal
+positions, torque on and off; every failure is a ``HardwareError`` naming the port and the servo.
+"""
+
+from __future__ import annotations
+
+import fcntl
+
+import dynamixel_sdk as sdk
+import numpy as np
+import serial
+
+from envs.hardware import xm430
+from envs.hardware.errors import HardwareError, port_problem
+
+
+class DynamixelBus:
+    """The servos ``ids`` (named ``names``) on ``port``; positions in rad, velocities in rad/s."""
+
+    def __init__(self, port: str, baud: int, ids: tuple[int, ...], names: tuple[str, ...]) -> None:
+        self.port, self.ids, self.names = port, ids, dict(zip(ids, names))
+        self._port = sdk.PortHandler(port)
+        self._packets = sdk.PacketHandler(2.0)
+        try:
+            self._port.setBaudRate(baud)
+        except serial.SerialException as error:
+            raise HardwareError(port_problem(port, "servo bus (U2D2)", error)) from None
+        try:  # the SDK does not lock the port: a second program on the bus would garble both
+            fcntl.flock(self._port.ser.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._port.closePort()
+            raise HardwareError(
+                f"servo bus (U2D2): serial port {port} is busy (another program has it open)"
+            ) from None
+        self._goal = sdk.GroupSyncWrite(self._port, self._packets, xm430.ADDR_GOAL_POSITION, 4)
+
+    def _servo(self, servo_id: int) -> str:
+        return f"servo {servo_id} ({self.names[servo_id]}) on {self.port}"
+
+    def _check(self, servo_id: int, result: int, error: int, doing: str) -> None:
+        if result != sdk.COMM_SUCCESS:
+            raise HardwareError(
+                f"{self._servo(servo_id)} does not answer {doing}: {self._packets.getTxRxResult(result)}"
+            )
+        if error & xm430.ALERT_BIT:
+            raise HardwareError(
+                f"{self._servo(servo_id)} reports a hardware error: {self.hardware_error(servo_id)}"
+            )
+        if error:
+            raise HardwareError(
+                f"{self._servo(servo_id)} refused {doing}: {self._packets.getRxPacketError(error)}"
+            )
+
+    def hardware_error(self, servo_id: int) -> str:
+        status, result, _ = self._packets.read1ByteTxRx(self._port, servo_id, xm430.ADDR_HARDWARE_ERROR)
+        return xm430.describe_hardware_error(status) if result == sdk.COMM_SUCCESS else "unreadable"
+
+    def ping_all(self) -> None:
+        """Every servo answers and is an XM430-W350."""
+        for servo_id in self.ids:
+            model, result, error = self._packets.ping(self._port, servo_id)
+            self._check(servo_id, result, error, "ping")
+            if model != xm430.MODEL_NUMBER:
+                raise HardwareError(
+                    f"{self._servo(servo_id)} is model {model}, not an XM430-W350 ({xm430.MODEL_NUMBER})"
+                )
+
+    def write1(self, servo_id: int, address: int, value: int, doing: str) -> None:
+        result, error = self._packets.write1ByteTxRx(self._port, servo_id, address, value)
+        self._check(servo_id, result, error, doing)
+
+    def set_torque(self, on: bool) -> None:
+        for servo_id in self.ids:
+            self.write1(servo_id, xm430.ADDR_TORQUE_ENABLE, int(on), f"torque {'on' if on else 'off'}")
+
+    def torque_off_best_effort(self) -> list[str]:
+        """Torque off on every servo that still answers; the problems, for the report (never raises)."""
+        problems = []
+        for servo_id in self.ids:
+            try:
+                self.write1(servo_id, xm430.ADDR_TORQUE_ENABLE, 0, "torque off")
+            except HardwareError as error:
+                problems.append(str(error))
+        return problems
+
+    def read_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Present positions (rad) and velocities (rad/s) of all servos, in one sync read."""
+        count = len(self.ids)
+        result = self._packets.syncReadTx(
+            self._port, xm430.STATE_ADDRESS, xm430.STATE_LENGTH, list(self.ids), count, False
+        )
+        if result != sdk.COMM_SUCCESS:
+            raise HardwareError(
+                f"servo bus on {self.port}: sync read failed: {self._packets.getTxRxResult(result)}"
+            )
+        positions, velocities = np.zeros(count), np.zeros(count)
+        for i, servo_id in enumerate(self.ids):  # the SDK's reader, keeping each servo's error byte
+            data, result, error = self._packets.readRx(self._port, servo_id, xm430.STATE_LENGTH)
+            self._check(servo_id, result, error, "sync read")
+            raw = bytes(data)
+            velocities[i] = xm430.signed32(int.from_bytes(raw[0:4], "little")) * xm430.VELOCITY_UNIT
+            positions[i] = xm430.raw_to_rad(xm430.signed32(int.from_bytes(raw[4:8], "little")))
+        return positions, velocities
+
+    def write_goals(self, angles: np.ndarray) -> None:
+        """Goal positions (rad) of all servos, in one sync write (no reply on the bus)."""
+        self._goal.clearParam()
+        for servo_id, angle in zip(self.ids, angles):
+            self._goal.addParam(
+                servo_id, list((xm430.rad_to_raw(float(angle)) % (1 << 32)).to_bytes(4, "little"))
+            )
+        result = self._goal.txPacket()
+        if result != sdk.COMM_SUCCESS:
+            raise HardwareError(
+                f"servo bus on {self.port}: sync write failed: {self._packets.getTxRxResult(result)}"
+            )
+
+    def close(self) -> None:
+        if self._port.is_open:
+            self._port.closePort()

@@ -1,0 +1,139 @@
+"""The real OpenMANIPULATOR-X and its lever sensor behind one small interface (in the spirit of LeRobot's
+``Robot``): connect, observe, act, disconnect — with the safety rules enforced here, below any policy.
+
+Safety: every goal is clipped to the joint limits and to ``max_step`` from the measured position; a servo
+that does not answer or reports a hardware error, or a lever sensor silent for longer than
+``lever_timeout``, makes the arm hold where it is and raises ``HardwareError``; ``disconnect`` turns the
+torque off and closes both ports, and runs on every way out (``with Robot(...)``, exceptions, Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from envs.hardware import xm430
+from envs.hardware.dynamixel import DynamixelBus
+from envs.hardware.errors import HardwareError
+from envs.hardware.lever_sensor import ADC_MAX, LeverSensor
+from envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN
+
+
+@dataclass(frozen=True)
+class HardwareConfig:
+    """Ports, calibration, the measured lever position and the safety limits of one lab's set-up."""
+
+    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+
+    dynamixel_port: str = "/dev/ttyUSB0"  # the U2D2
+    dynamixel_baud: int = xm430.BAUD_RATE
+    servo_ids: tuple[int, int, int, int, int] = xm430.SERVO_IDS  # joint1..joint4, gripper
+    lever_port: str = "/dev/ttyACM0"  # the Arduino Uno
+    lever_baud: int = 115_200
+    lever_position: tuple[float, float] = (0.22, 0.0)  # m, lever base in the robot base frame (measured)
+    adc_zero: float = ADC_MAX / 2  # potentiometer reading with the lever upright
+    rad_per_count: float = math.radians(270) / ADC_MAX  # a 270-degree potentiometer across 0..1023
+    max_step: float = 0.1  # rad: largest change of an arm joint's goal per command
+    reset_step: float = 0.04  # rad per control period while moving to an episode's start pose
+    lever_timeout: float = 0.1  # s without a lever reading before the watchdog stops the arm
+    identify_timeout: float = 3.0  # s for the Arduino to answer '?' (an Uno reboots when its port opens)
+    placement_tolerance: float = 0.03  # rad: how close the lever must be to an episode's start angle
+    placement_timeout: float = 120.0  # s the operator has to put the lever there
+
+
+@dataclass(frozen=True)
+class RobotState:
+    positions: np.ndarray  # (5,) rad: joint1..joint4, gripper servo
+    velocities: np.ndarray  # (5,) rad/s
+    lever_angle: float  # rad
+
+
+def _limits() -> tuple[np.ndarray, np.ndarray]:
+    arm = [ARM.joint(name) for name in ARM_JOINT_NAMES]
+    gripper = sorted(xm430.finger_to_servo(m) for m in (GRIPPER_CLOSED, GRIPPER_OPEN))
+    return np.array([*(j.lower for j in arm), gripper[0]]), np.array([*(j.upper for j in arm), gripper[1]])
+
+
+LOWER, UPPER = _limits()  # servo goals never leave these (the gripper's in servo radians)
+
+
+def safe_goals(goals: np.ndarray, measured: np.ndarray, max_step: float) -> np.ndarray:
+    """``goals`` within the joint limits and, for the arm joints, within ``max_step`` of ``measured``."""
+    safe = np.clip(np.asarray(goals, dtype=float), LOWER, UPPER)
+    safe[:4] = np.clip(safe[:4], measured[:4] - max_step, measured[:4] + max_step)
+    return safe
+
+
+class Robot:
+    def __init__(self, config: HardwareConfig) -> None:
+        self.config = config
+        self.bus: DynamixelBus | None = None
+        self.sensor: LeverSensor | None = None
+        self._measured: np.ndarray | None = None
+
+    def connect(self) -> None:
+        """Open both ports, check every servo and the sensor, and hold the arm where it stands."""
+        c = self.config
+        try:
+            self.bus = DynamixelBus(c.dynamixel_port, c.dynamixel_baud, c.servo_ids, xm430.SERVO_NAMES)
+            self.bus.ping_all()
+            self.bus.set_torque(False)  # the operating mode lives in EEPROM
+            for servo_id in c.servo_ids[:4]:
+                self.bus.write1(servo_id, xm430.ADDR_OPERATING_MODE, xm430.POSITION_MODE, "operating mode")
+            gripper_mode = xm430.CURRENT_BASED_POSITION_MODE
+            self.bus.write1(c.servo_ids[4], xm430.ADDR_OPERATING_MODE, gripper_mode, "operating mode")
+            self.sensor = LeverSensor(c.lever_port, c.lever_baud, c.adc_zero, c.rad_per_count)
+            self.sensor.identify(c.identify_timeout)
+            self._measured, _ = self.bus.read_state()
+            self.bus.write_goals(self._measured)  # torque on without a jump
+            self.bus.set_torque(True)
+        except BaseException:
+            self.disconnect()
+            raise
+
+    def observe(self) -> RobotState:
+        """Servo positions and velocities and the lever angle; the watchdog stops the arm if anything is
+        silent or in error."""
+        try:
+            positions, velocities = self.bus.read_state()
+            self._measured = positions
+            angle = self.sensor.angle(self.config.lever_timeout)
+        except HardwareError:
+            self.hold()
+            raise
+        return RobotState(positions, velocities, angle)
+
+    def act(self, goals: np.ndarray) -> np.ndarray:
+        """Send servo goals (rad) made safe; returns what was sent."""
+        safe = safe_goals(goals, self._measured, self.config.max_step)
+        self.bus.write_goals(safe)
+        return safe
+
+    def hold(self) -> None:
+        """Goals = the last measured positions, on every servo that still listens."""
+        if self.bus is not None and self._measured is not None:
+            try:
+                self.bus.write_goals(self._measured)
+            except HardwareError:
+                pass
+
+    def disconnect(self) -> list[str]:
+        """Torque off, both ports closed; safe to call twice. Returns what could not be done."""
+        problems = []
+        if self.bus is not None:
+            problems = self.bus.torque_off_best_effort()
+            self.bus.close()
+            self.bus = None
+        if self.sensor is not None:
+            self.sensor.close()
+            self.sensor = None
+        return problems
+
+    def __enter__(self) -> Robot:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.disconnect()
