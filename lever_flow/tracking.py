@@ -16,6 +16,10 @@ TAG_PREFIX = "lever_flow."
 # metric names, one place (the workflow logs them, `lever-flow runs` reads them)
 METRIC_TRAIN_SUCCESS = "train/success_rate"
 METRIC_EVAL_SUCCESS = "eval/success_rate"
+METRIC_DEPLOY_SUCCESS = "deploy/success_rate"
+METRIC_DEPLOY_FINAL_ERROR = "deploy/final_error_mean"
+METRIC_DEPLOY_CONTROL_HZ = "deploy/control_hz"  # achieved control rate: 1 / mean step period
+METRIC_DEPLOY_WORST_PERIOD = "deploy/worst_period"  # s: the longest step period
 
 
 def tag(name: str) -> str:

@@ -21,7 +21,7 @@ from envs.task import TaskConfig
 
 POSE_TOLERANCE = 0.03  # rad: the start pose is reached when every arm joint is this close
 POSE_TIMEOUT = 20.0  # s to reach a start pose before giving up
-GRIPPER_SETTLE = 0.5  # s for the gripper after the arm is in place
+GRIPPER_SETTLE = 0.3  # s for the gripper after the arm is in place
 EMULATED_PLACEMENT_TIMEOUT = 2.0  # s: the emulator places its lever at once
 
 

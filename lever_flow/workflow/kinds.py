@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel
 
-from lever_flow.workflow.schema import TrainParams
+from lever_flow.workflow.schema import DeployParams, TrainParams
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,12 @@ class StageKind:
 
 KINDS: dict[str, StageKind] = {
     "train": StageKind(TrainParams, "lever_flow.workflow.train_stage:run_train_stage", "checkpoint/agent.pt"),
+    "deploy": StageKind(
+        DeployParams,
+        "lever_flow.workflow.deploy_stage:run_deploy_stage",
+        output="episodes/episodes.json",
+        hardware=True,
+    ),
 }
 
 

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from envs.task import TaskConfig
+from envs.hardware.robot import HardwareConfig
+from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode
 from lever_flow.agent.config import AgentConfig
 
 STAGE_KINDS = ("train", "deploy", "explain")
@@ -24,6 +26,36 @@ class TrainParams(BaseModel):
     agent: AgentConfig = AgentConfig()
     task: TaskConfig = TaskConfig()
     eval_episodes: Annotated[int, Field(ge=1)] = 100  # held-out seeded episodes scored after training
+
+
+class DeployParams(BaseModel):
+    """A ``deploy`` stage: the upstream train stage's policy on the real arm, or on its emulator."""
+
+    model_config = ConfigDict(extra="forbid")
+    emulate: bool = True  # start `lever-flow emulate` and deploy on it instead of the arm
+    # reset options of each episode (see envs.task.RESET_OPTIONS); without lever_position, the
+    # hardware's measured one
+    episodes: list[dict[str, Any]] = Field(default_factory=lambda: [dict(e) for e in PAPER_TEST_EPISODES])
+    task: TaskConfig = TaskConfig()
+    hardware: HardwareConfig = HardwareConfig()
+
+    @field_validator("episodes")
+    @classmethod
+    def _episodes(cls, episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        if not episodes:
+            raise ValueError("at least one episode")
+        for i, options in enumerate(episodes):
+            try:
+                sample_episode(np.random.default_rng(0), TaskConfig(), options)
+            except ValueError as error:
+                raise ValueError(f"episode {i}: {error}") from None
+        return episodes
+
+    @model_validator(mode="after")
+    def _no_randomisation(self) -> DeployParams:
+        if self.task.randomization.enabled:
+            raise ValueError("task.randomization cannot be enabled: the real world is not randomised")
+        return self
 
 
 class Stage(BaseModel):

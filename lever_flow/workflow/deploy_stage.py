@@ -1,0 +1,70 @@
+"""The ``deploy`` stage: the upstream policy on the real arm (or the emulator) for the test episodes."""
+
+from __future__ import annotations
+
+import tempfile
+
+import mlflow
+import numpy as np
+
+from envs.emulator.process import EmulatorProcess
+from envs.hardware.errors import HardwareError
+from envs.hardware.sim import hardware_env
+from lever_flow import review, tracking
+from lever_flow.agent.train import Agent
+from lever_flow.episodes import EpisodeRecord, run_episode
+from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
+from lever_flow.workflow.loader import WorkflowError
+from lever_flow.workflow.schema import DeployParams
+
+EMULATOR_LOG = "emulator.log"  # what the emulator said (torque changes, faults), on the stage's run
+
+
+def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str, float]:
+    """Run the episodes inside the active MLflow run and log them under ``episodes/``."""
+    source = upstream_of_kind(upstream, "train")
+    if source is None:
+        raise WorkflowError("a deploy stage needs a train stage (the policy it deploys)")
+    with tempfile.TemporaryDirectory() as workdir:
+        checkpoint = mlflow.artifacts.download_artifacts(
+            run_id=source.run_id, artifact_path=KINDS["train"].output, dst_path=workdir
+        )
+        policy = Agent.load(checkpoint).state_policy()
+    mlflow.set_tag(tracking.tag("policy_from"), source.run_id)
+    hardware = params.hardware
+    episodes = [{"lever_position": hardware.lever_position, **options} for options in params.episodes]
+    emulator = None
+    try:
+        if params.emulate:
+            emulator = EmulatorProcess(hardware)
+            hardware = emulator.config
+        env = hardware_env(
+            hardware, params.task, emulated=params.emulate, say=lambda line: print(line, flush=True)
+        )
+        try:
+            records = [run_episode(env, policy, options=options) for options in episodes]
+        finally:
+            env.close()
+    except HardwareError as error:
+        raise WorkflowError(f"deploy: {error}") from None
+    finally:
+        if emulator is not None:
+            emulator.stop()
+            mlflow.log_text(emulator.log(), EMULATOR_LOG)
+    summary = review.log_episodes(records, review.DEPLOY_EPISODES_DIR)
+    metrics = {
+        tracking.METRIC_DEPLOY_SUCCESS: summary["success_rate"],
+        tracking.METRIC_DEPLOY_FINAL_ERROR: summary["final_error_mean"],
+        **control_rate(records),
+    }
+    mlflow.log_metrics(metrics)
+    return metrics
+
+
+def control_rate(records: list[EpisodeRecord]) -> dict[str, float]:
+    """The achieved control rate over all steps, and the longest step period."""
+    periods = np.concatenate([np.diff(r.times) for r in records])
+    return {
+        tracking.METRIC_DEPLOY_CONTROL_HZ: float(1.0 / periods.mean()),
+        tracking.METRIC_DEPLOY_WORST_PERIOD: float(periods.max()),
+    }
