@@ -97,7 +97,6 @@ class Emulator:
         self._torque_seen = {servo_id: False for servo_id in self.servos}
         self._lever_silent = False
         self._running = True
-        self._apply_faults(0.0)
 
     # --- physics ----------------------------------------------------------------------------------
     def _servo_angles(self) -> tuple[np.ndarray, np.ndarray]:
@@ -180,6 +179,7 @@ class Emulator:
         """Answer both ports and step the physics in real time until ``stop()``."""
         if on_ready is not None:
             on_ready()
+        self._apply_faults(None)  # the faults from the start
         dt = self.sim.model.opt.timestep
         start = time.monotonic()
         simulated = 0.0

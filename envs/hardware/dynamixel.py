@@ -77,6 +77,8 @@ class DynamixelBus:
 
     def torque_off_best_effort(self) -> list[str]:
         """Torque off on every servo that still answers; the problems, for the report (never raises)."""
+        # an interrupted transaction (Ctrl-C inside the SDK) leaves the port marked in use: take it back
+        self._port.is_using = False
         problems = []
         for servo_id in self.ids:
             try:

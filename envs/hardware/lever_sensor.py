@@ -82,7 +82,8 @@ class LeverSensor:
                     self._latest = reading
 
     def identify(self, timeout: float) -> None:
-        """Ask the Arduino who it is; an Uno resets when its port opens, so it may take a moment."""
+        """Ask the Arduino who it is and wait for its first reading; an Uno resets when its port opens,
+        so it may take a moment."""
         deadline = time.monotonic() + timeout
         while not self._identified.is_set():
             if time.monotonic() > deadline:
@@ -92,6 +93,10 @@ class LeverSensor:
                 )
             self._serial.write(IDENTIFY)
             self._identified.wait(0.25)
+        while self._latest is None:
+            if time.monotonic() > deadline:
+                raise HardwareError(f"lever sensor on {self.port} answers but sends no readings")
+            time.sleep(LINE_PERIOD)
 
     def angle(self, max_age: float) -> float:
         """The latest lever angle, rad; HardwareError if no reading arrived within ``max_age`` s."""

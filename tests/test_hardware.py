@@ -1,0 +1,187 @@
+"""The hardware path on the emulator: lever sensor parsing and calibration, the safety rules, every way an
+episode can end badly (silent sensor, servo error, silent servo, Ctrl-C) leaving the torque off and the
+ports closed, and clear messages for missing and busy ports."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import dynamixel_sdk as sdk
+import numpy as np
+import pytest
+import torch
+
+from envs.emulator.process import EmulatorProcess
+from envs.hardware import xm430
+from envs.hardware.dynamixel import DynamixelBus
+from envs.hardware.errors import HardwareError
+from envs.hardware.lever_sensor import adc_to_angle, angle_to_adc, parse_line
+from envs.hardware.robot import LOWER, UPPER, HardwareConfig, Robot, safe_goals
+from envs.hardware.sim import hardware_env
+from envs.task import PAPER_TEST_EPISODES, TaskConfig
+from lever_flow.episodes import run_episode
+
+CONFIG = HardwareConfig()
+TASK = TaskConfig(horizon=40)
+
+
+class Still(torch.nn.Module):
+    """A policy that holds the arm (the safety paths do not depend on what the policy does)."""
+
+    def forward(self, state):
+        return torch.zeros(state.shape[0], 4)
+
+
+def torque_states(emulator: EmulatorProcess, ids=xm430.SERVO_IDS) -> dict[int, int]:
+    """Each servo's Torque Enable, read over the bus with the official SDK."""
+    port = sdk.PortHandler(emulator.config.dynamixel_port)
+    port.openPort()
+    handler = sdk.PacketHandler(2.0)
+    try:
+        return {i: handler.read1ByteTxRx(port, i, xm430.ADDR_TORQUE_ENABLE)[0] for i in ids}
+    finally:
+        port.closePort()
+
+
+def torque_went_on_and_off(emulator: EmulatorProcess, ids=xm430.SERVO_IDS) -> bool:
+    said = emulator.lines
+    return all(
+        f"torque {i} on" in said and said.index(f"torque {i} off") > said.index(f"torque {i} on") for i in ids
+    )
+
+
+@pytest.mark.parametrize(
+    ("line", "expected"),
+    [("L,1234,512\r\n", (1234, 512)), ("L,0,0", (0, 0)), ("L,99,1023\r", (99, 1023))],
+)
+def test_lever_lines_are_parsed(line, expected):
+    reading = parse_line(line)
+    assert (reading.millis, reading.adc) == expected
+
+
+@pytest.mark.parametrize(
+    "line", ["ID,lever-flow-lever,1", "L,12", "L,a,5", "L,1,1024", "X,1,2", "", "L,1,-1"]
+)
+def test_anything_else_is_not_a_reading(line):
+    assert parse_line(line) is None
+
+
+def test_the_calibration_maps_readings_to_angles_and_back():
+    zero, per_count = CONFIG.adc_zero, CONFIG.rad_per_count
+    assert adc_to_angle(zero, zero, per_count) == 0.0
+    for angle in (-1.3, -0.6, 0.0, 0.25, 1.0):
+        assert adc_to_angle(angle_to_adc(angle, zero, per_count), zero, per_count) == pytest.approx(
+            angle, abs=per_count
+        )
+    assert angle_to_adc(10.0, zero, per_count) == 1023 and angle_to_adc(-10.0, zero, per_count) == 0
+
+
+def test_goals_stay_within_joint_limits_and_the_largest_step():
+    measured = np.array([0.0, 1.45, 0.0, 0.0, 0.0])
+    goals = safe_goals(np.array([4.0, 2.0, -0.5, 0.05, 5.0]), measured, max_step=0.1)
+    assert goals[0] == pytest.approx(0.1)  # a step, not a jump to 4 rad
+    assert goals[1] == pytest.approx(UPPER[1])  # the joint limit beats the step
+    assert goals[2] == pytest.approx(-0.1) and goals[3] == pytest.approx(0.05)
+    assert goals[4] == pytest.approx(UPPER[4])  # the gripper: its range, no step limit
+    assert np.all(goals >= LOWER) and np.all(goals <= UPPER)
+
+
+def test_a_missing_port_is_named():
+    robot = Robot(HardwareConfig(dynamixel_port="/dev/ttyNOTHERE"))
+    with pytest.raises(HardwareError, match=r"servo bus \(U2D2\): no serial port /dev/ttyNOTHERE"):
+        robot.connect()
+    assert robot.bus is None and robot.sensor is None
+
+
+def test_a_busy_port_is_named_and_a_silent_arduino_too():
+    with EmulatorProcess(CONFIG) as emulator:
+        c = emulator.config
+        first = DynamixelBus(c.dynamixel_port, c.dynamixel_baud, c.servo_ids, xm430.SERVO_NAMES)
+        try:
+            with pytest.raises(HardwareError, match=f"serial port {c.dynamixel_port} is busy"):
+                DynamixelBus(c.dynamixel_port, c.dynamixel_baud, c.servo_ids, xm430.SERVO_NAMES)
+        finally:
+            first.close()
+        # a port where nothing answers '?': not the Arduino, or no sketch on it
+        master, slave = os.openpty()
+        try:
+            wrong = HardwareConfig(
+                dynamixel_port=c.dynamixel_port, lever_port=os.ttyname(slave), identify_timeout=0.5
+            )
+            with pytest.raises(HardwareError, match="no 'ID,lever-flow-lever,1' reply to '\\?' within 0.5 s"):
+                Robot(wrong).connect()
+        finally:
+            os.close(master)
+            os.close(slave)
+        assert torque_states(emulator) == dict.fromkeys(xm430.SERVO_IDS, 0)
+
+
+def test_a_servo_that_does_not_answer_at_connect_is_named():
+    with EmulatorProcess(CONFIG, faults=("servo-silent:13",)) as emulator:
+        with pytest.raises(HardwareError, match=r"servo 13 \(joint3\) on /dev/\S+ does not answer ping"):
+            Robot(emulator.config).connect()
+
+
+@pytest.mark.parametrize(
+    ("fault", "message", "answering"),
+    [
+        ("lever-silent@1", r"lever sensor on /dev/\S+ silent for 0\.\d+ s", xm430.SERVO_IDS),
+        ("servo-error:13@1", r"servo 13 \(joint3\) on /dev/\S+ reports a hardware error: overheating", None),
+        ("servo-silent:12@1", r"servo 12 \(joint2\) on /dev/\S+ does not answer sync read", (11, 13, 14, 15)),
+    ],
+)
+def test_the_watchdog_ends_the_episode_and_leaves_the_torque_off(fault, message, answering):
+    answering = answering or xm430.SERVO_IDS
+    with EmulatorProcess(CONFIG, faults=(fault,)) as emulator:
+        env = hardware_env(emulator.config, TASK, emulated=True)
+        try:
+            with pytest.raises(HardwareError, match=message):
+                run_episode(env, Still(), options=PAPER_TEST_EPISODES[0])
+        finally:
+            env.close()
+        assert env.sim.robot.bus is None and env.sim.robot.sensor is None  # both ports closed
+        assert torque_states(emulator, answering) == dict.fromkeys(answering, 0)
+        assert torque_went_on_and_off(emulator, answering)
+
+
+CTRL_C_SCRIPT = textwrap.dedent(
+    """
+    import sys, torch
+    from envs.hardware.robot import HardwareConfig
+    from envs.hardware.sim import hardware_env
+    from envs.task import PAPER_TEST_EPISODES, TaskConfig
+    from lever_flow.episodes import run_episode
+
+    class Still(torch.nn.Module):
+        def forward(self, state):
+            return torch.zeros(state.shape[0], 4)
+
+    env = hardware_env(HardwareConfig(dynamixel_port=sys.argv[1], lever_port=sys.argv[2]), TaskConfig(), True)
+    print("running", flush=True)
+    try:
+        run_episode(env, Still(), options=PAPER_TEST_EPISODES[0])
+    finally:
+        env.close()
+    """
+)
+
+
+def test_ctrl_c_during_an_episode_leaves_the_torque_off():
+    with EmulatorProcess(CONFIG) as emulator:
+        c = emulator.config
+        deploy = subprocess.Popen(
+            [sys.executable, "-c", CTRL_C_SCRIPT, c.dynamixel_port, c.lever_port],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert deploy.stdout.readline().strip() == "running"
+        time.sleep(1.5)  # the reset takes about a second: this is inside the episode
+        deploy.send_signal(signal.SIGINT)
+        _, stderr = deploy.communicate(timeout=30)
+        assert deploy.returncode != 0 and "KeyboardInterrupt" in stderr
+        assert torque_states(emulator) == dict.fromkeys(xm430.SERVO_IDS, 0)
+        assert torque_went_on_and_off(emulator)
