@@ -56,7 +56,7 @@ def test_the_smoke_workflow_makes_a_parent_run_with_a_child_per_stage(smoke):
     assert parent.info.status == "FINISHED" and parent.data.tags["lever_flow.workflow"] == "smoke"
     children = [r for r in runs_of(cwd) if r.data.tags.get("mlflow.parentRunId") == run_id]
     stages = {r.data.tags["lever_flow.stage"]: r for r in children}
-    assert set(stages) == {"pretrain", "finetune"}
+    assert set(stages) == {"pretrain", "finetune", "deploy"}
     assert all(
         r.info.status == "FINISHED" and r.info.experiment_id == parent.info.experiment_id for r in children
     )
@@ -120,11 +120,42 @@ def test_the_logged_policy_loads_and_maps_the_state_to_actions(smoke, monkeypatc
     assert actions.shape == (3, 4) and actions.abs().max() <= 1
 
 
+def test_the_deploy_stage_runs_the_finetuned_policy_on_the_emulator(smoke):
+    import numpy as np
+
+    from lever_flow.episodes import EpisodeRecord
+
+    cwd, run_id, result = smoke
+    stages = {
+        r.data.tags["lever_flow.stage"]: r
+        for r in runs_of(cwd)
+        if r.data.tags.get("mlflow.parentRunId") == run_id
+    }
+    deploy = stages["deploy"]
+    assert deploy.data.tags["lever_flow.policy_from"] == stages["finetune"].info.run_id
+    metrics = deploy.data.metrics
+    assert 0.0 <= metrics["deploy/success_rate"] <= 1.0 and metrics["deploy/final_error_mean"] > 0
+    assert 15 < metrics["deploy/control_hz"] <= 21 and 0.045 < metrics["deploy/worst_period"] < 0.2
+    c = client(cwd)
+    logged = {a.path for a in c.list_artifacts(deploy.info.run_id, "episodes")}
+    assert {"episodes/episode_0.npz", "episodes/episode_1.npz", "episodes/episodes.json"} <= logged
+    local = c.download_artifacts(deploy.info.run_id, "episodes/episode_1.npz", str(cwd))
+    record = EpisodeRecord.load(local)
+    assert record.states.shape == (21, 20) and record.actions.shape == (20, 4)
+    assert record.states[0, 18] == pytest.approx(-0.4, abs=0.01)  # the lever where the episode put it
+    assert np.allclose(record.states[0, 12:14], [0.2, 0.05], atol=1e-6)
+    said = Path(c.download_artifacts(deploy.info.run_id, "emulator.log", str(cwd))).read_text().splitlines()
+    for servo_id in (11, 12, 13, 14, 15):  # the torque went on for the episodes and off at the end
+        assert said.index(f"torque {servo_id} off") > said.index(f"torque {servo_id} on")
+        assert said[::-1].index(f"torque {servo_id} off") < said[::-1].index(f"torque {servo_id} on")
+
+
 def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
     cwd, run_id, _ = smoke
     again = lever_flow(cwd, "run", str(SMOKE), "-S", "pretrain.agent.seed=3", "--force", "finetune")
     assert again.returncode == 0, again.stderr[-2000:]
     assert "pretrain: cached" in again.stdout and "finetune: running" in again.stdout
+    assert "deploy: running" in again.stdout  # a hardware stage is never cached
     listing = lever_flow(cwd, "runs")
     assert listing.returncode == 0 and "CACHED" in listing.stdout and "smoke" in listing.stdout
 
@@ -147,7 +178,6 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         ("name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n", [], "needs unknown stage 'ghost'"),
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
         ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
-        ("name: x\nstages:\n  a: {kind: train}\n  d: {kind: deploy, needs: [a]}\n", [], "not available"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, message):
@@ -166,7 +196,11 @@ def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, m
 def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
     result = lever_flow(tmp_path, "run", str(SMOKE), "--dry-run")
     assert result.returncode == 0
-    assert result.stdout.splitlines() == ["pretrain: train", "finetune: train <- pretrain"]
+    assert result.stdout.splitlines() == [
+        "pretrain: train",
+        "finetune: train <- pretrain",
+        "deploy: deploy <- finetune",
+    ]
     assert not (tmp_path / "mlflow.db").exists()
 
 
@@ -180,7 +214,7 @@ def test_the_paper_workflow_is_valid_and_refuses_stage_kinds_not_built_yet(tmp_p
         "explain: explain <- deploy",
     ]
     result = lever_flow(tmp_path, "run", str(ROOT / "workflows" / "paper.yaml"))
-    assert result.returncode == 2 and "'deploy' is not available" in result.stderr
+    assert result.returncode == 2 and "'explain' is not available" in result.stderr
     assert not (tmp_path / "mlflow.db").exists()
 
 
@@ -191,14 +225,14 @@ def _engine_in(tmp_path, monkeypatch):
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")  # restored afterwards
-    real = engine._stage_runner("train")
+    real = engine._stage_runner
     failure = {}
 
     def runner(kind):
         def run(params, upstream):
-            if params.backend == "mujoco" and "exception" in failure:
+            if getattr(params, "backend", None) == "mujoco" and "exception" in failure:
                 raise failure["exception"]
-            return real(params, upstream)
+            return real(kind)(params, upstream)
 
         return run
 

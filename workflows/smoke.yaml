@@ -1,6 +1,6 @@
 # The paper's graph with tiny budgets: checks the whole pipeline in well under two minutes.
 name: smoke
-description: pretrain (PyBullet) -> finetune (MuJoCo), tiny budgets
+description: pretrain (PyBullet) -> finetune (MuJoCo) -> deploy (emulator), tiny budgets
 stages:
   pretrain:
     kind: train
@@ -17,3 +17,12 @@ stages:
               lr_actor: 8.0e-4, lr_critic: 8.0e-4}
       task: {randomization: {enabled: true}}
       eval_episodes: 4
+  deploy:
+    kind: deploy
+    needs: [finetune]
+    params:
+      emulate: true
+      episodes:
+        - {start: home, lever_angle: 0.5, goal: -0.3}
+        - {start: home, lever_angle: -0.4, goal: 0.4, lever_position: [0.2, 0.05]}
+      task: {horizon: 20}
