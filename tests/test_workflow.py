@@ -39,6 +39,15 @@ def runs_of(cwd: Path):
     return [run for e in c.search_experiments() for run in c.search_runs([e.experiment_id])]
 
 
+def stages_of(cwd: Path, run_id: str) -> dict:
+    """The stage runs of workflow run ``run_id``, by stage name."""
+    return {
+        r.data.tags["lever_flow.stage"]: r
+        for r in runs_of(cwd)
+        if r.data.tags.get("mlflow.parentRunId") == run_id
+    }
+
+
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     """One smoke workflow run, shared by the checks below."""
@@ -94,11 +103,7 @@ def test_parameters_metrics_and_artefacts_are_logged(smoke):
 
 def test_the_finetune_stage_starts_from_the_pretrain_policy(smoke):
     cwd, run_id, _ = smoke
-    stages = {
-        r.data.tags["lever_flow.stage"]: r
-        for r in runs_of(cwd)
-        if r.data.tags.get("mlflow.parentRunId") == run_id
-    }
+    stages = stages_of(cwd, run_id)
     finetune = stages["finetune"]
     assert finetune.data.tags["lever_flow.init_from"] == stages["pretrain"].info.run_id
     assert finetune.data.params["finetune.backend"] == "mujoco"
@@ -125,12 +130,8 @@ def test_the_deploy_stage_runs_the_finetuned_policy_on_the_emulator(smoke):
 
     from lever_flow.episodes import EpisodeRecord
 
-    cwd, run_id, result = smoke
-    stages = {
-        r.data.tags["lever_flow.stage"]: r
-        for r in runs_of(cwd)
-        if r.data.tags.get("mlflow.parentRunId") == run_id
-    }
+    cwd, run_id, _ = smoke
+    stages = stages_of(cwd, run_id)
     deploy = stages["deploy"]
     assert deploy.data.tags["lever_flow.policy_from"] == stages["finetune"].info.run_id
     metrics = deploy.data.metrics
