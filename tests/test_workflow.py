@@ -151,6 +151,24 @@ def test_the_deploy_stage_runs_the_finetuned_policy_on_the_emulator(smoke):
         assert said[::-1].index(f"torque {servo_id} off") < said[::-1].index(f"torque {servo_id} on")
 
 
+def test_a_deploy_without_its_hardware_fails_in_one_line_and_leaves_no_run_running(smoke):
+    cwd, run_id, _ = smoke
+    missing = "deploy.hardware.dynamixel_port=/dev/ttyNOTHERE"
+    result = lever_flow(
+        cwd, "stage", "deploy", "--run-id", run_id, "-S", "deploy.emulate=false", "-S", missing
+    )
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: deploy: servo bus (U2D2): no serial port /dev/ttyNOTHERE")
+    deploys = [r for r in runs_of(cwd) if r.data.tags.get("lever_flow.stage") == "deploy"]
+    assert "FAILED" in {r.info.status for r in deploys} and "RUNNING" not in {r.info.status for r in deploys}
+    bad = lever_flow(cwd, "stage", "deploy", "--run-id", run_id, "-S", "deploy.episodes=[{goal: 3}]")
+    assert (
+        bad.returncode == 2
+        and "deploy.params.episodes: episode 0: reset option goal=3 is outside" in bad.stderr
+    )
+
+
 def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
     cwd, run_id, _ = smoke
     again = lever_flow(cwd, "run", str(SMOKE), "-S", "pretrain.agent.seed=3", "--force", "finetune")
