@@ -245,7 +245,7 @@ def emulate(
     try:
         faults = tuple(Fault.parse(text) for text in fault or ())
     except ValueError as error:
-        raise typer.BadParameter(str(error), param_hint="--fault") from None
+        _fail(f"--fault: {error}")
 
     def say(line: str) -> None:
         typer.echo(line)

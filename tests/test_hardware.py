@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from envs.emulator.process import EmulatorProcess
+from envs.emulator.server import Fault
 from envs.hardware import xm430
 from envs.hardware.dynamixel import DynamixelBus
 from envs.hardware.errors import HardwareError
@@ -185,3 +186,17 @@ def test_ctrl_c_during_an_episode_leaves_the_torque_off():
         assert deploy.returncode != 0 and "KeyboardInterrupt" in stderr
         assert torque_states(emulator) == dict.fromkeys(xm430.SERVO_IDS, 0)
         assert torque_went_on_and_off(emulator)
+
+
+def test_faults_are_read_from_their_command_line_form():
+    assert Fault.parse("lever-silent") == Fault("lever-silent")
+    assert Fault.parse("servo-error:13@2.5") == Fault("servo-error", 13, 2.5)
+    for bad, message in [
+        ("nonsense", "expected KIND"),
+        ("servo-error", "name a servo ID"),
+        ("lever-silent:12", "name a servo ID"),
+        ("servo-silent:99", "no servo 99 on the bus"),
+        ("servo-error:13@soon", "expected KIND"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            Fault.parse(bad)

@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from envs.hardware.robot import HardwareConfig
-from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode
+from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
 from lever_flow.agent.config import AgentConfig
 
 STAGE_KINDS = ("train", "deploy", "explain")
@@ -50,6 +50,12 @@ class DeployParams(BaseModel):
             except ValueError as error:
                 raise ValueError(f"episode {i}: {error}") from None
         return episodes
+
+    @field_validator("hardware")
+    @classmethod
+    def _reachable(cls, hardware: HardwareConfig) -> HardwareConfig:
+        validate_lever_position(hardware.lever_position)  # episodes without their own stand there
+        return hardware
 
     @model_validator(mode="after")
     def _no_randomisation(self) -> DeployParams:
