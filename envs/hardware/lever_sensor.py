@@ -113,5 +113,5 @@ class LeverSensor:
 
     def close(self) -> None:
         self._stop.set()
+        self._thread.join(timeout=1.0)  # its reads time out within 0.05 s
         self._serial.close()
-        self._thread.join(timeout=1.0)

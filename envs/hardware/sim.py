@@ -42,7 +42,11 @@ class HardwareSim:
         self.config, self.period, self.emulated, self.say = config, control_period, emulated, say
         self.robot = Robot(config)
         self.robot.connect()
-        self._state = self.robot.observe()
+        try:
+            self._state = self.robot.observe()
+        except BaseException:
+            self.robot.disconnect()
+            raise
         self._tick = time.monotonic()
         self._lever_base: tuple[float, float] | None = None
 
