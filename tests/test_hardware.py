@@ -2,6 +2,7 @@
 episode can end badly (silent sensor, servo error, silent servo, Ctrl-C) leaving the torque off and the
 ports closed, and clear messages for missing and busy ports."""
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -200,3 +201,30 @@ def test_faults_are_read_from_their_command_line_form():
     ]:
         with pytest.raises(ValueError, match=message):
             Fault.parse(bad)
+
+
+def test_on_the_real_arm_the_operator_places_the_lever_and_the_reset_waits_for_the_sensor():
+    with EmulatorProcess(CONFIG) as emulator:
+        asked = []
+        config = dataclasses.replace(emulator.config, placement_timeout=1.0)
+
+        def operator(message: str) -> None:  # a helpful operator: puts the lever where asked
+            asked.append(message)
+            if len(asked) == 1:
+                env.sim.robot.sensor.send("P,0.2484,0.0766,0.6")
+
+        env = hardware_env(config, TaskConfig(horizon=5), emulated=False, say=operator)
+        try:
+            record = run_episode(env, Still(), options=PAPER_TEST_EPISODES[0])
+            assert record.states[0, 18] == pytest.approx(0.6, abs=0.01)
+            assert (
+                asked[0]
+                == "place the lever with its base at x=0.248 m, y=0.077 m and at +0.600 rad (within 0.03 rad)"
+            )
+            with pytest.raises(
+                HardwareError, match=r"reads \+0\.60\d rad, not the episode's start -0\.500 rad"
+            ):
+                env.reset(options={**PAPER_TEST_EPISODES[2], "lever_position": (0.2484, 0.0766)})
+            assert asked[1] == "place the lever at -0.500 rad (within 0.03 rad)"  # the base stays put
+        finally:
+            env.close()

@@ -145,6 +145,7 @@ def test_the_deploy_stage_runs_the_finetuned_policy_on_the_emulator(smoke):
     assert record.states.shape == (21, 20) and record.actions.shape == (20, 4)
     assert record.states[0, 18] == pytest.approx(-0.4, abs=0.01)  # the lever where the episode put it
     assert np.allclose(record.states[0, 12:14], [0.2, 0.05], atol=1e-6)
+    assert np.allclose(record.states[0, :4], [np.arctan2(0.05, 0.2), -1.0, 0.7, 0.3], atol=0.03)  # home
     said = Path(c.download_artifacts(deploy.info.run_id, "emulator.log", str(cwd))).read_text().splitlines()
     for servo_id in (11, 12, 13, 14, 15):  # the torque went on for the episodes and off at the end
         assert said.index(f"torque {servo_id} off") > said.index(f"torque {servo_id} on")
