@@ -28,6 +28,8 @@ from lever_flow.episodes import run_episode
 
 CONFIG = HardwareConfig()
 TASK = TaskConfig(horizon=40)
+# an episode whose lever the emulator's arm already faces (joint1 = 0): the quickest reset
+FACING = {**PAPER_TEST_EPISODES[0], "lever_position": CONFIG.lever_position}
 
 
 class Still(torch.nn.Module):
@@ -131,8 +133,16 @@ def test_a_servo_that_does_not_answer_at_connect_is_named():
     ("fault", "message", "answering"),
     [
         ("lever-silent@1", r"lever sensor on /dev/\S+ silent for 0\.\d+ s", xm430.SERVO_IDS),
-        ("servo-error:13@1", r"servo 13 \(joint3\) on /dev/\S+ reports a hardware error: overheating", None),
-        ("servo-silent:12@1", r"servo 12 \(joint2\) on /dev/\S+ does not answer sync read", (11, 13, 14, 15)),
+        (
+            "servo-error:13@1",
+            r"servo 13 \(joint3\) on /dev/\S+ reports a hardware error: overheating",
+            None,
+        ),
+        (
+            "servo-silent:12@1",
+            r"servo 12 \(joint2\) on /dev/\S+ does not answer sync read",
+            (11, 13, 14, 15),
+        ),
     ],
 )
 def test_the_watchdog_ends_the_episode_and_leaves_the_torque_off(fault, message, answering):
@@ -141,7 +151,7 @@ def test_the_watchdog_ends_the_episode_and_leaves_the_torque_off(fault, message,
         env = hardware_env(emulator.config, TASK, emulated=True)
         try:
             with pytest.raises(HardwareError, match=message):
-                run_episode(env, Still(), options=PAPER_TEST_EPISODES[0])
+                run_episode(env, Still(), options=FACING)  # the reset takes ~0.6 s: this fails in the episode
         finally:
             env.close()
         assert env.sim.robot.bus is None and env.sim.robot.sensor is None  # both ports closed
@@ -206,7 +216,7 @@ def test_faults_are_read_from_their_command_line_form():
 def test_on_the_real_arm_the_operator_places_the_lever_and_the_reset_waits_for_the_sensor():
     with EmulatorProcess(CONFIG) as emulator:
         asked = []
-        config = dataclasses.replace(emulator.config, placement_timeout=1.0)
+        config = dataclasses.replace(emulator.config, placement_timeout=0.5)
 
         def operator(message: str) -> None:  # a helpful operator: puts the lever where asked
             asked.append(message)

@@ -142,7 +142,7 @@ def test_the_deploy_stage_runs_the_finetuned_policy_on_the_emulator(smoke):
     assert {"episodes/episode_0.npz", "episodes/episode_1.npz", "episodes/episodes.json"} <= logged
     local = c.download_artifacts(deploy.info.run_id, "episodes/episode_1.npz", str(cwd))
     record = EpisodeRecord.load(local)
-    assert record.states.shape == (21, 20) and record.actions.shape == (20, 4)
+    assert record.states.shape == (11, 20) and record.actions.shape == (10, 4)
     assert record.states[0, 18] == pytest.approx(-0.4, abs=0.01)  # the lever where the episode put it
     assert np.allclose(record.states[0, 12:14], [0.2, 0.05], atol=1e-6)
     assert np.allclose(record.states[0, :4], [np.arctan2(0.05, 0.2), -1.0, 0.7, 0.3], atol=0.03)  # home
@@ -163,11 +163,6 @@ def test_a_deploy_without_its_hardware_fails_in_one_line_and_leaves_no_run_runni
     assert lines[0].startswith("error: deploy: servo bus (U2D2): no serial port /dev/ttyNOTHERE")
     deploys = [r for r in runs_of(cwd) if r.data.tags.get("lever_flow.stage") == "deploy"]
     assert "FAILED" in {r.info.status for r in deploys} and "RUNNING" not in {r.info.status for r in deploys}
-    bad = lever_flow(cwd, "stage", "deploy", "--run-id", run_id, "-S", "deploy.episodes=[{goal: 3}]")
-    assert (
-        bad.returncode == 2
-        and "deploy.params.episodes: episode 0: reset option goal=3 is outside" in bad.stderr
-    )
 
 
 def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
@@ -198,6 +193,12 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         ("name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n", [], "needs unknown stage 'ghost'"),
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
         ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
+        (
+            "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    params:\n"
+            "      episodes: [{goal: 3}]\n",
+            [],
+            ":7: stages.d.params.episodes: episode 0: reset option goal=3 is outside [-1.0, 1.0] rad",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, message):

@@ -25,4 +25,4 @@ stages:
       episodes:
         - {start: home, lever_angle: 0.5, goal: -0.3}
         - {start: home, lever_angle: -0.4, goal: 0.4, lever_position: [0.2, 0.05]}
-      task: {horizon: 20}
+      task: {horizon: 10}
