@@ -238,3 +238,8 @@ def test_on_the_real_arm_the_operator_places_the_lever_and_the_reset_waits_for_t
             assert asked[1] == "place the lever at -0.500 rad (within 0.03 rad)"  # the base stays put
         finally:
             env.close()
+
+
+def test_an_emulator_that_cannot_start_says_why_and_leaves_nothing_running():
+    with pytest.raises(HardwareError, match="the emulator did not start: error: --fault: fault 'boom'"):
+        EmulatorProcess(CONFIG, faults=("boom",))

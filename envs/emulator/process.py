@@ -36,13 +36,19 @@ class EmulatorProcess:
         self.lines: list[str] = []
         self._ports = threading.Event()
         threading.Thread(target=self._drain, name="emulator-output", daemon=True).start()
-        if not self._ports.wait(START_TIMEOUT) or len(self.lines) < 2:
-            self.stop()
+        try:
+            self.config = self._with_ports(config)
+        except BaseException:
+            self.stop()  # never leave a half-started emulator behind
+            raise
+
+    def _with_ports(self, config: HardwareConfig) -> HardwareConfig:
+        """``config`` with the ports the emulator prints first: ``dynamixel: <path>``, ``lever: <path>``."""
+        self._ports.wait(START_TIMEOUT)
+        ports = dict(line.split(": ", 1) for line in self.lines[:2] if ": " in line)
+        if set(ports) != {"dynamixel", "lever"}:
             raise HardwareError(f"the emulator did not start: {' | '.join(self.lines[-5:]) or 'no output'}")
-        ports = dict(line.split(": ", 1) for line in self.lines[:2])
-        self.config = dataclasses.replace(
-            config, dynamixel_port=ports["dynamixel"], lever_port=ports["lever"]
-        )
+        return dataclasses.replace(config, dynamixel_port=ports["dynamixel"], lever_port=ports["lever"])
 
     def _drain(self) -> None:
         """Keep everything it says (torque changes, faults); the first two lines are its ports."""
