@@ -240,6 +240,6 @@ def test_on_the_real_arm_the_operator_places_the_lever_and_the_reset_waits_for_t
             env.close()
 
 
-def test_an_emulator_that_cannot_start_says_why_and_leaves_nothing_running():
+def test_an_emulator_that_cannot_start_says_why():
     with pytest.raises(HardwareError, match="the emulator did not start: error: --fault: fault 'boom'"):
         EmulatorProcess(CONFIG, faults=("boom",))
