@@ -150,11 +150,13 @@ def permutation_attributions(
 def rank_agreement(a: Attributions, b: Attributions) -> dict[str, dict[str, float]]:
     """How far two estimators agree, per action: Spearman rank correlation of their global importance
     rankings (mean |attribution| per feature), and the median over steps of the per-step Spearman
-    correlation of the signed attributions."""
+    correlation of the signed attributions; over the features either estimator credits at all."""
     agreement = {}
     for k, action in enumerate(a.action_names):
-        ranking = _spearman(a.importance[:, k], b.importance[:, k])
-        per_step = [_spearman(a.values[t, :, k], b.values[t, :, k]) for t in range(len(a.values))]
+        # features neither estimator credits (constant over background and episode) would agree trivially
+        used = (a.importance[:, k] > 0) | (b.importance[:, k] > 0)
+        ranking = _spearman(a.importance[used, k], b.importance[used, k])
+        per_step = [_spearman(a.values[t, used, k], b.values[t, used, k]) for t in range(len(a.values))]
         agreement[action] = {
             "importance_spearman": ranking,
             "per_step_spearman_median": float(np.nanmedian(per_step)) if any(np.isfinite(per_step)) else 0.0,

@@ -16,6 +16,8 @@ TAG_PREFIX = "lever_flow."
 # metric names, one place (the workflow logs them, `lever-flow runs` reads them)
 METRIC_TRAIN_SUCCESS = "train/success_rate"
 METRIC_EVAL_SUCCESS = "eval/success_rate"
+METRIC_EXPLAIN_ADDITIVITY = "explain/additivity_error"  # DeepExplainer: max |sum(SHAP) + E[f] - f(x)|
+METRIC_EXPLAIN_AGREEMENT = "explain/rank_agreement"  # + "/<action>": Spearman, DeepExplainer vs second
 
 
 def tag(name: str) -> str:

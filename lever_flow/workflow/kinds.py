@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel
 
-from lever_flow.workflow.schema import TrainParams
+from lever_flow.workflow.schema import ExplainParams, TrainParams
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,9 @@ class StageKind:
 
 KINDS: dict[str, StageKind] = {
     "train": StageKind(TrainParams, "lever_flow.workflow.train_stage:run_train_stage", "checkpoint/agent.pt"),
+    "explain": StageKind(
+        ExplainParams, "lever_flow.workflow.explain_stage:run_explain_stage", "explain/shap_values.npz"
+    ),
 }
 
 

@@ -26,6 +26,34 @@ class TrainParams(BaseModel):
     eval_episodes: Annotated[int, Field(ge=1)] = 100  # held-out seeded episodes scored after training
 
 
+class SecondEstimatorParams(BaseModel):
+    """shap's model-agnostic PermutationExplainer, run beside DeepExplainer on the same background."""
+
+    model_config = ConfigDict(extra="forbid")
+    max_evals: Annotated[int, Field(ge=50)] = 500  # model evaluations per explained step
+    background_samples: Annotated[int, Field(ge=1)] = 100  # background rows each evaluation averages
+    seed: int = 0
+
+
+class ExplainParams(BaseModel):
+    """An ``explain`` stage: SHAP attributions of the deployed policy over one of the deploy episodes."""
+
+    model_config = ConfigDict(extra="forbid")
+    explained_episode: Annotated[int, Field(ge=0)] = 0  # the paper explained its first episode
+    background_episodes: list[Annotated[int, Field(ge=0)]] | None = None  # None: all the other episodes
+    second_estimator: SecondEstimatorParams = SecondEstimatorParams()
+    top_k: Annotated[int, Field(ge=1)] = 6  # features labelled in the force plots
+
+    @model_validator(mode="after")
+    def _background_is_not_explained(self) -> ExplainParams:
+        if self.background_episodes is not None:
+            if not self.background_episodes:
+                raise ValueError("background_episodes is empty")
+            if self.explained_episode in self.background_episodes:
+                raise ValueError(f"episode {self.explained_episode} is both explained and in the background")
+        return self
+
+
 class Stage(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: Literal["train", "deploy", "explain"]

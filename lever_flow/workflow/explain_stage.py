@@ -1,0 +1,161 @@
+"""The ``explain`` stage: SHAP attributions of the deployed policy over one deploy episode, with the checks
+that make them trustworthy, tracked in MLflow (everything is written first, then logged in one go)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import mlflow
+import numpy as np
+
+from lever_flow import explain, explain_plots, tracking
+from lever_flow.agent.train import Agent
+from lever_flow.explain_rerun import save_recording
+from lever_flow.review import DEPLOY_EPISODES_DIR, load_episodes, recording_id
+from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
+from lever_flow.workflow.loader import WorkflowError
+from lever_flow.workflow.schema import ExplainParams
+
+OUTPUT = Path(KINDS["explain"].output)  # DeepExplainer's attributions, the artefact handed downstream
+EXPLAIN_DIR, SHAP_VALUES = OUTPUT.parent.as_posix(), OUTPUT.name
+SECOND_SHAP_VALUES = "shap_values_permutation.npz"
+RECORDING = "attributions.rrd"
+
+
+def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[str, float]:
+    """Explain one episode of the upstream deploy stage inside the active MLflow run."""
+    deploy = upstream_of_kind(upstream, "deploy")
+    if deploy is None:
+        raise WorkflowError("the explain stage needs a deploy stage (add it to the stage's needs)")
+    records = load_episodes(deploy.run_id, DEPLOY_EPISODES_DIR)
+    background_episodes = _check_episodes(params, deploy.run_id, len(records))
+    train_run = mlflow.get_run(deploy.run_id).data.tags.get(tracking.tag("policy_from"))
+    if train_run is None:
+        raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
+    with tempfile.TemporaryDirectory() as workdir:
+        out = Path(workdir) / EXPLAIN_DIR
+        out.mkdir()
+        policy = explain.explainable(_load_policy(train_run, workdir).state_policy())
+        background = np.concatenate([records[i].states[:-1] for i in background_episodes])
+        states = records[params.explained_episode].states[:-1]  # the states the policy acted on
+
+        start = time.perf_counter()
+        deep = explain.deep_attributions(policy, background, states)
+        deep_seconds = time.perf_counter() - start
+        second_params = params.second_estimator
+        start = time.perf_counter()
+        second = explain.permutation_attributions(
+            policy,
+            background,
+            states,
+            max_evals=second_params.max_evals,
+            background_samples=second_params.background_samples,
+            seed=second_params.seed,
+        )
+        second_seconds = time.perf_counter() - start
+
+        agreement = explain.rank_agreement(deep, second)
+        correlation = explain.feature_correlation(background)
+        _write_outputs(out, params, deep, second, correlation)
+        (out / "checks.json").write_text(
+            json.dumps(
+                {
+                    "deploy_run": deploy.run_id,
+                    "policy_from": train_run,
+                    "explained_episode": params.explained_episode,
+                    "background_episodes": background_episodes,
+                    "additivity_error": {
+                        deep.estimator: deep.additivity_error,
+                        second.estimator: second.additivity_error,
+                    },
+                    "rank_agreement": agreement,
+                    "correlated_pairs": explain.correlated_pairs(correlation, deep.feature_names),
+                    "constant_features": [
+                        name for name, row in zip(deep.feature_names, correlation) if np.isnan(row).all()
+                    ],
+                    "seconds": {deep.estimator: deep_seconds, second.estimator: second_seconds},
+                },
+                indent=2,
+                default=_json_number,
+            )
+        )
+        save_recording(
+            deep, out / RECORDING, recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
+        )
+        mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)
+    metrics = {
+        tracking.METRIC_EXPLAIN_ADDITIVITY: deep.additivity_error,
+        **{
+            f"{tracking.METRIC_EXPLAIN_AGREEMENT}/{action}": values["importance_spearman"]
+            for action, values in agreement.items()
+        },
+    }
+    mlflow.log_metrics(
+        {**metrics, "perf/explain_deep_s": deep_seconds, "perf/explain_second_s": second_seconds}
+    )
+    mlflow.set_tag(tracking.tag("policy_from"), train_run)
+    return metrics
+
+
+def _check_episodes(params: ExplainParams, run_id: str, count: int) -> list[int]:
+    """The background episodes, after refusing indices the deploy run does not have."""
+    if count == 0:
+        raise WorkflowError(f"deploy run {run_id} has no episodes under {DEPLOY_EPISODES_DIR}/ to explain")
+    if params.explained_episode >= count:
+        raise WorkflowError(
+            f"explained_episode {params.explained_episode}: deploy run {run_id} has episodes 0-{count - 1}"
+        )
+    if params.background_episodes is None:
+        background = [i for i in range(count) if i != params.explained_episode]
+        if not background:
+            raise WorkflowError(f"deploy run {run_id} has one episode: none is left for the background")
+        return background
+    for index in params.background_episodes:
+        if index >= count:
+            raise WorkflowError(
+                f"background_episodes {index}: deploy run {run_id} has episodes 0-{count - 1}"
+            )
+    return list(params.background_episodes)
+
+
+def _load_policy(train_run: str, workdir: str) -> Agent:
+    checkpoint = KINDS["train"].output
+    try:
+        path = mlflow.artifacts.download_artifacts(
+            run_id=train_run, artifact_path=checkpoint, dst_path=workdir
+        )
+    except mlflow.exceptions.MlflowException:
+        raise WorkflowError(f"train run {train_run} (the deployed policy) has no {checkpoint}") from None
+    return Agent.load(path)
+
+
+def _write_outputs(
+    out: Path,
+    params: ExplainParams,
+    deep: explain.Attributions,
+    second: explain.Attributions,
+    correlation: np.ndarray,
+) -> None:
+    deep.save(out / SHAP_VALUES)
+    second.save(out / SECOND_SHAP_VALUES)
+    for a, action in enumerate(deep.action_names):
+        explain_plots.force_over_time(deep, a, out / f"force_{action}.png", top_k=params.top_k)
+        explain_plots.force_html(deep, a, out / f"force_{action}.html")
+    explain_plots.importance_bars(deep, out / "importance.png")
+    explain_plots.importance_bars(second, out / f"importance_{second.estimator}.png")
+    with open(out / "correlation.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["feature", *deep.feature_names])
+        for name, row in zip(deep.feature_names, correlation):
+            writer.writerow([name, *(f"{v:.4f}" if np.isfinite(v) else "" for v in row)])
+    explain_plots.correlation_heatmap(correlation, deep.feature_names, out / "correlation.png")
+
+
+def _json_number(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

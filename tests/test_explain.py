@@ -1,0 +1,290 @@
+"""SHAP explanations: exact on policies with a known answer, additive on the real policy, and the explain
+stage end to end on a temporary MLflow store (a train run's checkpoint, a deploy run's episodes)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pydantic
+import pytest
+import torch
+import yaml
+from mlflow.entities import RunStatus
+from mlflow.tracking import MlflowClient
+
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.task import ACTION_NAMES, PAPER_TEST_EPISODES, STATE_NAMES, STATE_SIZE, TaskConfig
+from lever_flow import explain, tracking
+from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.train import Agent
+from lever_flow.episodes import run_episode
+from lever_flow.explain_rerun import entity_path
+from lever_flow.review import DEPLOY_EPISODES_DIR, RERUN_APP_ID, log_episodes, recording_id
+from lever_flow.workflow import engine, kinds
+from lever_flow.workflow.loader import WorkflowError
+from lever_flow.workflow.schema import ExplainParams
+
+HORIZON = 20  # short episodes keep DeepExplainer (one backward per step and action) quick
+EPISODES = 5  # the paper's: four for the background, one explained
+RERUN = Path(sys.executable).parent / "rerun"
+
+
+def _states(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(size=(n, STATE_SIZE)).astype(np.float32)
+
+
+def test_a_linear_policy_gets_its_exact_shapley_values_from_both_estimators():
+    torch.manual_seed(0)
+    linear = torch.nn.Linear(STATE_SIZE, 4)
+    background, states = _states(80), _states(10, seed=1)
+    w, b = linear.weight.detach().double().numpy(), linear.bias.detach().double().numpy()
+    exact = (states - background.mean(0))[:, :, None] * w.T[None]  # w_i (x_i - E[x_i]): (steps, 20, 4)
+    deep = explain.deep_attributions(linear, background, states)
+    assert deep.values.shape == (10, STATE_SIZE, 4)
+    assert np.allclose(deep.values, exact, atol=1e-5)
+    assert np.allclose(deep.expected, w @ background.mean(0) + b, atol=1e-5)
+    assert deep.additivity_error < 1e-5
+    second = explain.permutation_attributions(
+        linear, background, states, max_evals=100, background_samples=len(background)
+    )
+    assert np.allclose(second.values, exact, atol=1e-5) and second.additivity_error < 1e-5
+    agreement = explain.rank_agreement(deep, second)
+    assert all(a["importance_spearman"] == pytest.approx(1.0) for a in agreement.values())
+
+
+def _agent(hidden_sizes: tuple[int, ...], states: np.ndarray, seed: int = 0) -> Agent:
+    """An untrained agent whose normalisers have seen ``states`` (so normalisation does something)."""
+    torch.manual_seed(seed)
+    agent = Agent(AgentConfig(hidden_sizes=hidden_sizes), STATE_SIZE - 1, 1, 4, HORIZON)
+    agent.observation_normalizer.update(torch.as_tensor(states[:, :-1]))
+    agent.goal_normalizer.update(torch.as_tensor(states[:, -1:]))
+    return agent
+
+
+def test_the_explainable_policy_is_the_policy_and_its_attributions_add_up():
+    states = _states(200) * np.linspace(0.01, 1.0, STATE_SIZE, dtype=np.float32)
+    policy = _agent((256, 256, 256), states).state_policy()
+    model = explain.explainable(policy)
+    far = torch.as_tensor(_states(500, seed=2) * 3)  # many beyond the normaliser's +-5 clip
+    assert torch.allclose(model(far), policy(far), atol=1e-5)
+    deep = explain.deep_attributions(model, states[:80], states[80:100])
+    assert deep.additivity_error < 1e-4
+    # the policy module as it is (functional clamp and tanh) is not additive under DeepExplainer
+    with pytest.warns(UserWarning, match="unrecognized nn.Module"):
+        raw = explain.deep_attributions(policy, states[:80], states[80:100])
+    assert raw.additivity_error > 100 * deep.additivity_error
+
+
+def test_feature_correlation_marks_constant_features_and_finds_correlated_pairs():
+    x = _states(300)
+    x[:, 1] = 2 * x[:, 0] + 0.01 * x[:, 2]
+    x[:, 13] = 0.2
+    corr = explain.feature_correlation(x)
+    assert corr[0, 1] == pytest.approx(1.0, abs=1e-3) and abs(corr[0, 3]) < 0.2
+    assert np.isnan(corr[13]).all() and np.isnan(corr[:, 13]).all()
+    pairs = explain.correlated_pairs(corr, STATE_NAMES)
+    assert pairs[0]["features"] == [STATE_NAMES[0], STATE_NAMES[1]]
+
+
+def test_explain_params_refuse_an_episode_both_explained_and_in_the_background():
+    with pytest.raises(pydantic.ValidationError, match="both explained and in the background"):
+        ExplainParams(explained_episode=1, background_episodes=[0, 1])
+    with pytest.raises(pydantic.ValidationError):
+        ExplainParams(explained_episode=-1)
+
+
+# --- the stage, on a temporary MLflow store ---------------------------------------------------------------
+
+WORKFLOW = {
+    "name": "explain-test",
+    "stages": {
+        "deploy": {"kind": "deploy", "params": {}},
+        "explain": {
+            "kind": "explain",
+            "needs": ["deploy"],
+            "params": {"second_estimator": {"max_evals": 100}},
+        },
+    },
+}
+
+
+class DeployStandIn(pydantic.BaseModel):
+    """Until the deploy stage (#7) lands: its kind, as the explain stage sees it (what it hands on)."""
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A workflow run whose deploy stage finished: five MuJoCo episodes of a policy whose actor is one
+    linear layer (then tanh), deployed from a train run's checkpoint."""
+    root = tmp_path_factory.mktemp("explain")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(root)
+        tracking.configure(uri)
+        env = LeverMuJoCoEnv(TaskConfig(horizon=HORIZON))
+        warmup = _agent((), np.zeros((1, STATE_SIZE), np.float32))
+        seen = run_episode(env, warmup.state_policy(), options=PAPER_TEST_EPISODES[0]).states
+        agent = _agent((), seen)
+        policy = agent.state_policy()
+        records = [run_episode(env, policy, options=o) for o in PAPER_TEST_EPISODES[:EPISODES]]
+        env.close()
+        experiment = tracking.experiment_id(WORKFLOW["name"])
+        with mlflow.start_run(experiment_id=experiment, run_name="train") as train:
+            agent.save(root / "agent.pt")
+            mlflow.log_artifact(str(root / "agent.pt"), "checkpoint")
+        workflow_tags = {tracking.tag("workflow"): WORKFLOW["name"]}
+        with mlflow.start_run(experiment_id=experiment, tags=workflow_tags) as parent:
+            mlflow.log_text(yaml.safe_dump(WORKFLOW), engine.WORKFLOW_ARTEFACT)
+            deploy_tags = {tracking.tag("stage"): "deploy", tracking.tag("policy_from"): train.info.run_id}
+            with mlflow.start_run(experiment_id=experiment, nested=True, tags=deploy_tags) as deploy:
+                log_episodes(records, DEPLOY_EPISODES_DIR)
+        if "deploy" not in kinds.KINDS:
+            patch.setitem(
+                kinds.KINDS,
+                "deploy",
+                kinds.StageKind(DeployStandIn, "unused:unused", f"{DEPLOY_EPISODES_DIR}/episodes.json", True),
+            )
+        yield {
+            "root": root,
+            "uri": uri,
+            "parent": parent.info.run_id,
+            "deploy": deploy.info.run_id,
+            "policy": policy,
+            "records": records,
+        }
+
+
+def _explain(store, *overrides: str) -> list[str]:
+    said: list[str] = []
+    loaded = engine.workflow_of_run(store["parent"], overrides, store["uri"])
+    engine.run_workflow(
+        loaded, tracking_uri=store["uri"], resume_run_id=store["parent"], only="explain", echo=said.append
+    )
+    return said
+
+
+def _explain_runs(store) -> list:
+    client = MlflowClient(store["uri"])
+    runs = client.search_runs(
+        [client.get_experiment_by_name(WORKFLOW["name"]).experiment_id],
+        filter_string=f"tags.`{tracking.tag('stage')}` = 'explain'",
+        order_by=["attributes.start_time DESC"],
+    )
+    return runs
+
+
+def _known_answer(policy, background: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """DeepLIFT's rescale rule on tanh(W clip((x - mean) / std) + b), averaged over the background:
+    each feature's share of the linear part's change, times tanh's average slope over that change."""
+    goal_policy = policy.policy
+    mean = torch.cat([goal_policy.observation_normalizer.mean, goal_policy.goal_normalizer.mean]).double()
+    std = torch.cat([goal_policy.observation_normalizer.std, goal_policy.goal_normalizer.std]).double()
+    layer = goal_policy.actor.net[0]
+    w, b = layer.weight.detach().double().numpy(), layer.bias.detach().double().numpy()
+    clip = goal_policy.observation_normalizer.clip
+
+    def normalised(x):
+        return np.clip((x - mean.numpy()) / std.numpy(), -clip, clip)
+
+    cx, cr = normalised(states.astype(np.float64)), normalised(background.astype(np.float64))
+    zx, zr = cx @ w.T + b, cr @ w.T + b  # (steps, 4), (refs, 4)
+    slope = (np.tanh(zx)[:, None] - np.tanh(zr)[None]) / (zx[:, None] - zr[None])  # (steps, refs, 4)
+    share = (cx[:, None, :, None] - cr[None, :, :, None]) * w.T[None, None]  # (steps, refs, 20, 4)
+    return (share * slope[:, :, None, :]).mean(1)
+
+
+def test_the_stage_reproduces_the_known_answer_and_logs_everything(store):
+    said = _explain(store)
+    assert said[0].startswith("explain: running") and said[-1].startswith("explain: done"), said
+    run = _explain_runs(store)[0]
+    assert run.info.status == "FINISHED"
+    assert run.data.tags[tracking.tag("policy_from")]
+    client = MlflowClient(store["uri"])
+    local = Path(client.download_artifacts(run.info.run_id, "explain", str(store["root"] / "dl")))
+    names = {p.name for p in local.iterdir()}
+    assert {
+        "shap_values.npz",
+        "shap_values_permutation.npz",
+        "importance.png",
+        "correlation.csv",
+        "correlation.png",
+        "checks.json",
+        "attributions.rrd",
+        *(f"force_{a}.png" for a in ACTION_NAMES),
+        *(f"force_{a}.html" for a in ACTION_NAMES),
+    } <= names
+    attributions = explain.Attributions.load(local / "shap_values.npz")
+    records = store["records"]
+    background = np.concatenate([r.states[:-1] for r in records[1:]])  # default: all but episode 0
+    states = records[0].states[:-1]
+    assert attributions.values.shape == (HORIZON, STATE_SIZE, 4)
+    assert attributions.feature_names == STATE_NAMES and attributions.action_names == ACTION_NAMES
+    assert np.allclose(attributions.states, states)
+    assert np.allclose(attributions.outputs, records[0].actions, atol=1e-5)  # what the policy did
+    assert np.allclose(attributions.values, _known_answer(store["policy"], background, states), atol=1e-4)
+    metrics = run.data.metrics
+    assert metrics[tracking.METRIC_EXPLAIN_ADDITIVITY] < 1e-4
+    for action in ACTION_NAMES:
+        assert -1 <= metrics[f"{tracking.METRIC_EXPLAIN_AGREEMENT}/{action}"] <= 1
+    checks = json.loads((local / "checks.json").read_text())
+    assert checks["background_episodes"] == [1, 2, 3, 4] and checks["deploy_run"] == store["deploy"]
+    assert set(checks["rank_agreement"]) == set(ACTION_NAMES)
+    assert (local / "force_gripper.html").read_text().lstrip().lower().startswith("<html")
+    header = (local / "correlation.csv").read_text().splitlines()[0].split(",")
+    assert header == ["feature", *STATE_NAMES]
+
+
+def test_the_attributions_are_a_valid_rerun_recording_of_the_explained_episode(store):
+    _explain(store, "explain.explained_episode=2", "explain.background_episodes=[0, 1]")
+    run = _explain_runs(store)[0]
+    client = MlflowClient(store["uri"])
+    path = client.download_artifacts(run.info.run_id, "explain/attributions.rrd", str(store["root"] / "rrd"))
+    verify = subprocess.run([str(RERUN), "rrd", "verify", path], capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run([str(RERUN), "rrd", "print", path], capture_output=True, text=True, timeout=60)
+    assert printed.returncode == 0, printed.stderr
+    assert RERUN_APP_ID in printed.stdout
+    assert recording_id(store["deploy"], DEPLOY_EPISODES_DIR, 2) in printed.stdout
+    assert entity_path("gripper", "lever_angle") in printed.stdout
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (("explain.explained_episode=7",), "explained_episode 7: deploy run {deploy} has episodes 0-4"),
+        (
+            ("explain.background_episodes=[1, 9]",),
+            "background_episodes 9: deploy run {deploy} has episodes 0-4",
+        ),
+    ],
+)
+def test_a_bad_episode_index_fails_the_run_before_anything_is_logged(store, overrides, message):
+    before = len(_explain_runs(store))
+    with pytest.raises(WorkflowError, match=message.format(deploy=store["deploy"])):
+        _explain(store, *overrides)
+    runs = _explain_runs(store)
+    assert len(runs) == before + 1
+    failed = runs[0]
+    assert failed.info.status == RunStatus.to_string(RunStatus.FAILED)
+    assert MlflowClient(store["uri"]).list_artifacts(failed.info.run_id) == []
+    assert MlflowClient(store["uri"]).get_run(store["parent"]).info.status == "FAILED"
+
+
+def test_a_deploy_run_without_episodes_is_refused(store):
+    from lever_flow.workflow.explain_stage import run_explain_stage
+
+    client = MlflowClient(store["uri"])
+    with mlflow.start_run(
+        experiment_id=client.get_experiment_by_name(WORKFLOW["name"]).experiment_id
+    ) as empty:
+        pass
+    upstream = [kinds.Upstream("deploy", "deploy", empty.info.run_id)]
+    with mlflow.start_run() as run:
+        with pytest.raises(WorkflowError, match=f"deploy run {empty.info.run_id} has no episodes"):
+            run_explain_stage(ExplainParams(), upstream)
+    assert client.list_artifacts(run.info.run_id) == []
+    with pytest.raises(WorkflowError, match="needs a deploy stage"):
+        run_explain_stage(ExplainParams(), [])
