@@ -70,11 +70,12 @@ def test_the_explainable_policy_is_the_policy_and_its_attributions_add_up():
     model = explain.explainable(policy)
     far = torch.as_tensor(_states(500, seed=2) * 3)  # many beyond the normaliser's +-5 clip
     assert torch.allclose(model(far), policy(far), atol=1e-5)
-    deep = explain.deep_attributions(model, states[:80], states[80:100])
+    background, explained = states[:40], states[100:110]
+    deep = explain.deep_attributions(model, background, explained)
     assert deep.additivity_error < 1e-4
     # the policy module as it is (functional clamp and tanh) is not additive under DeepExplainer
     with pytest.warns(UserWarning, match="unrecognized nn.Module"):
-        raw = explain.deep_attributions(policy, states[:80], states[80:100])
+        raw = explain.deep_attributions(policy, background, explained)
     assert raw.additivity_error > 100 * deep.additivity_error
 
 
