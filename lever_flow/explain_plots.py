@@ -34,14 +34,14 @@ def force_over_time(attributions: Attributions, action: int, path: str | Path, t
             # red bands grow downwards from the output, blue upwards: each ends where it pushed to
             nxt = edge - sign * part[:, feature]
             shade = 0.85 - 0.5 * rank / max(top_k, 1) if rank < top_k else 0.25
-            ax.fill_between(steps, edge, nxt, color=cmap(shade), linewidth=0, step="mid")
+            ax.fill_between(steps, edge, nxt, color=cmap(shade), linewidth=0)
             if rank < top_k and part[:, feature].max() > 0:
                 t = int(np.argmax(part[:, feature]))
                 if part[t, feature] > 0.04 * (np.abs(values).sum(1).max() or 1):
                     ax.annotate(
                         attributions.feature_names[feature],
                         (t, (edge[t] + nxt[t]) / 2),
-                        ha="center",
+                        ha="left" if t < 0.1 * len(steps) else "right" if t > 0.9 * len(steps) else "center",
                         va="center",
                         fontsize=7,
                         color="white" if shade > 0.6 else "black",

@@ -1,0 +1,102 @@
+"""Seconds to explain one 100-step episode with each estimator of the explain stage.
+
+    python benchmarks/explain_speed.py [--horizon 100] [--rounds 1] [--max-evals 500]
+                                       [--background-samples 100]
+
+The policy has the paper's network sizes (actor 20-256-256-256-4, normalisers inside) with random
+weights; five MuJoCo episodes of it give the states: four are the background (400 states), the first is
+explained, as in the explain stage. Times are wall clock per round (median over rounds); the first
+PermutationExplainer call also compiles shap's numba kernels once per process, reported apart.
+Target (issue #8): DeepExplainer under 10 s. Prints a table and a final JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.task import PAPER_TEST_EPISODES, TaskConfig
+from lever_flow import explain
+from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.train import Agent
+from lever_flow.episodes import run_episode
+from lever_flow.workflow.schema import SecondEstimatorParams
+
+TARGET_DEEP_S = 10.0
+
+
+def episodes(horizon: int) -> tuple[torch.nn.Module, np.ndarray, np.ndarray]:
+    """The explainable policy, the background states (four episodes) and the explained states (one)."""
+    torch.manual_seed(0)
+    config = AgentConfig()
+    agent = Agent(config, 19, 1, 4, horizon)
+    env = LeverMuJoCoEnv(TaskConfig(horizon=horizon))
+    warmup = run_episode(env, agent.state_policy(), options=PAPER_TEST_EPISODES[0]).states
+    agent.observation_normalizer.update(torch.as_tensor(warmup[:, :-1]))
+    agent.goal_normalizer.update(torch.as_tensor(warmup[:, -1:]))
+    policy = agent.state_policy()
+    records = [run_episode(env, policy, options=o) for o in PAPER_TEST_EPISODES]
+    env.close()
+    background = np.concatenate([r.states[:-1] for r in records[1:]])
+    return explain.explainable(policy), background, records[0].states[:-1]
+
+
+def timed(function, *args, **kwargs):
+    start = time.perf_counter()
+    result = function(*args, **kwargs)
+    return time.perf_counter() - start, result
+
+
+def main() -> None:
+    defaults = SecondEstimatorParams()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--horizon", type=int, default=TaskConfig.horizon)
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--max-evals", type=int, default=defaults.max_evals)
+    parser.add_argument("--background-samples", type=int, default=defaults.background_samples)
+    args = parser.parse_args()
+
+    model, background, states = episodes(args.horizon)
+    second = {"max_evals": args.max_evals, "background_samples": args.background_samples}
+    tiny = states[:2]
+    compile_s, _ = timed(explain.permutation_attributions, model, background, tiny, max_evals=50)
+    deep_s, perm_s = [], []
+    for _ in range(args.rounds):
+        seconds, deep = timed(explain.deep_attributions, model, background, states)
+        deep_s.append(seconds)
+        seconds, perm = timed(explain.permutation_attributions, model, background, states, **second)
+        perm_s.append(seconds)
+    agreement = explain.rank_agreement(deep, perm)
+    result = {
+        "steps": len(states),
+        "background_states": len(background),
+        "torch_threads": torch.get_num_threads(),
+        "deep_s": float(np.median(deep_s)),
+        "permutation_s": float(np.median(perm_s)),
+        "permutation_first_call_compile_s": compile_s,
+        "permutation": second,
+        "deep_additivity_error": deep.additivity_error,
+        "permutation_additivity_error": perm.additivity_error,
+        "importance_spearman_min": min(a["importance_spearman"] for a in agreement.values()),
+        "deep_target_s": TARGET_DEEP_S,
+        "deep_meets_target": float(np.median(deep_s)) < TARGET_DEEP_S,
+    }
+    print(f"explain one {len(states)}-step episode against {len(background)} background states")
+    print(f"{'estimator':<36} {'seconds':>8} {'additivity error':>17}")
+    print(f"{'DeepExplainer':<36} {result['deep_s']:>8.2f} {deep.additivity_error:>17.2e}")
+    label = f"PermutationExplainer ({args.max_evals} evals, {args.background_samples} bg)"
+    print(f"{label:<36} {result['permutation_s']:>8.2f} {perm.additivity_error:>17.2e}")
+    print(f"{'  + numba compile, first call only':<36} {compile_s:>8.2f}")
+    print(f"importance-ranking agreement, min over actions: {result['importance_spearman_min']:.3f}")
+    verdict = "met" if result["deep_meets_target"] else "NOT met"
+    print(f"DeepExplainer target < {TARGET_DEEP_S:.0f} s: {verdict}")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
