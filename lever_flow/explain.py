@@ -6,7 +6,7 @@ No MLflow here: arrays in, arrays out (the explain stage tracks them, ``explain_
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -49,29 +49,14 @@ class Attributions:
         return np.abs(self.values).mean(0)
 
     def save(self, path: str | Path) -> None:
-        np.savez_compressed(
-            path,
-            values=self.values,
-            expected=self.expected,
-            states=self.states,
-            outputs=self.outputs,
-            estimator=self.estimator,
-            feature_names=np.array(self.feature_names),
-            action_names=np.array(self.action_names),
-        )
+        np.savez_compressed(path, **{f.name: np.asarray(getattr(self, f.name)) for f in fields(self)})
 
     @classmethod
     def load(cls, path: str | Path) -> Attributions:
         with np.load(path) as data:
-            return cls(
-                values=data["values"],
-                expected=data["expected"],
-                states=data["states"],
-                outputs=data["outputs"],
-                estimator=str(data["estimator"]),
-                feature_names=tuple(str(n) for n in data["feature_names"]),
-                action_names=tuple(str(n) for n in data["action_names"]),
-            )
+            arrays = {f.name: data[f.name] for f in fields(cls)}
+        names = {key: tuple(str(n) for n in arrays[key]) for key in ("feature_names", "action_names")}
+        return cls(**{**arrays, **names, "estimator": str(arrays["estimator"])})
 
 
 def explainable(policy: StatePolicy) -> nn.Sequential:
