@@ -37,68 +37,50 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
     if train_run is None:
         raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
     with tempfile.TemporaryDirectory() as workdir:
-        out = Path(workdir) / EXPLAIN_DIR
-        out.mkdir()
         policy = explain.explainable(_load_policy(train_run, workdir).state_policy())
         background = np.concatenate([records[i].states[:-1] for i in background_episodes])
         states = records[params.explained_episode].states[:-1]  # the states the policy acted on
-
-        start = time.perf_counter()
-        deep = explain.deep_attributions(policy, background, states)
-        deep_seconds = time.perf_counter() - start
-        second_params = params.second_estimator
-        start = time.perf_counter()
-        second = explain.permutation_attributions(
+        deep, deep_seconds = _timed(explain.deep_attributions, policy, background, states)
+        second, second_seconds = _timed(
+            explain.permutation_attributions,
             policy,
             background,
             states,
-            max_evals=second_params.max_evals,
-            background_samples=second_params.background_samples,
-            seed=second_params.seed,
+            **params.second_estimator.model_dump(),  # max_evals, background_samples, seed
         )
-        second_seconds = time.perf_counter() - start
-
         agreement = explain.rank_agreement(deep, second)
         correlation = explain.feature_correlation(background)
+        checks = {
+            "deploy_run": deploy.run_id,
+            "policy_from": train_run,
+            "explained_episode": params.explained_episode,
+            "background_episodes": background_episodes,
+            "additivity_error": {a.estimator: a.additivity_error for a in (deep, second)},
+            "rank_agreement": agreement,
+            "correlated_pairs": explain.correlated_pairs(correlation, deep.feature_names),
+            "constant_features": [n for n, r in zip(deep.feature_names, correlation) if np.isnan(r).all()],
+            "seconds": {deep.estimator: deep_seconds, second.estimator: second_seconds},
+        }
+        out = Path(workdir) / EXPLAIN_DIR
+        out.mkdir()
         _write_outputs(out, params, deep, second, correlation)
-        (out / "checks.json").write_text(
-            json.dumps(
-                {
-                    "deploy_run": deploy.run_id,
-                    "policy_from": train_run,
-                    "explained_episode": params.explained_episode,
-                    "background_episodes": background_episodes,
-                    "additivity_error": {
-                        deep.estimator: deep.additivity_error,
-                        second.estimator: second.additivity_error,
-                    },
-                    "rank_agreement": agreement,
-                    "correlated_pairs": explain.correlated_pairs(correlation, deep.feature_names),
-                    "constant_features": [
-                        name for name, row in zip(deep.feature_names, correlation) if np.isnan(row).all()
-                    ],
-                    "seconds": {deep.estimator: deep_seconds, second.estimator: second_seconds},
-                },
-                indent=2,
-                default=_json_number,
-            )
-        )
-        save_recording(
-            deep, out / RECORDING, recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
-        )
-        mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)
-    metrics = {
-        tracking.METRIC_EXPLAIN_ADDITIVITY: deep.additivity_error,
-        **{
-            f"{tracking.METRIC_EXPLAIN_AGREEMENT}/{action}": values["importance_spearman"]
-            for action, values in agreement.items()
-        },
-    }
-    mlflow.log_metrics(
-        {**metrics, "perf/explain_deep_s": deep_seconds, "perf/explain_second_s": second_seconds}
-    )
+        (out / "checks.json").write_text(json.dumps(_plain_json(checks), indent=2))
+        episode = recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
+        save_recording(deep, out / RECORDING, episode)
+        mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)  # all of it, once everything is written
+    metrics = {tracking.METRIC_EXPLAIN_ADDITIVITY: deep.additivity_error}
+    for action, values in agreement.items():
+        metrics[f"{tracking.METRIC_EXPLAIN_AGREEMENT}/{action}"] = values["importance_spearman"]
+    seconds = {"perf/explain_deep_s": deep_seconds, "perf/explain_second_s": second_seconds}
+    mlflow.log_metrics({**metrics, **seconds})
     mlflow.set_tag(tracking.tag("policy_from"), train_run)
     return metrics
+
+
+def _timed(function, *args, **kwargs):
+    start = time.perf_counter()
+    result = function(*args, **kwargs)
+    return result, time.perf_counter() - start
 
 
 def _check_episodes(params: ExplainParams, run_id: str, count: int) -> list[int]:
@@ -155,7 +137,12 @@ def _write_outputs(
     explain_plots.correlation_heatmap(correlation, deep.feature_names, out / "correlation.png")
 
 
-def _json_number(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+def _plain_json(value):
+    """Plain JSON: numpy scalars as numbers, an undefined (NaN) correlation or agreement as null."""
+    if isinstance(value, dict):
+        return {k: _plain_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain_json(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    return value
