@@ -1,11 +1,12 @@
 """Seconds to explain one 100-step episode with each estimator of the explain stage.
 
     python benchmarks/explain_speed.py [--horizon 100] [--rounds 1] [--max-evals 500]
-                                       [--background-samples 100]
+                                       [--background-samples 100] [--threads 1 2]
 
 The policy has the paper's network sizes (actor 20-256-256-256-4, normalisers inside) with random
 weights; five MuJoCo episodes of it give the states: four are the background (400 states), the first is
-explained, as in the explain stage. Times are wall clock per round (median over rounds); the first
+explained, as in the explain stage. DeepExplainer is timed at each of ``--threads`` torch threads (the
+stage uses ``ExplainParams.torch_threads``). Times are wall clock, medians over rounds; the first
 PermutationExplainer call also compiles shap's numba kernels once per process, reported apart.
 Target (issue #8): DeepExplainer under 10 s. Prints a table and a final JSON line.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -25,7 +27,7 @@ from lever_flow import explain
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.train import Agent
 from lever_flow.episodes import run_episode
-from lever_flow.workflow.schema import SecondEstimatorParams
+from lever_flow.workflow.schema import ExplainParams
 
 TARGET_DEEP_S = 10.0
 
@@ -53,30 +55,37 @@ def timed(function, *args, **kwargs):
 
 
 def main() -> None:
-    defaults = SecondEstimatorParams()
+    defaults = ExplainParams()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--horizon", type=int, default=TaskConfig.horizon)
     parser.add_argument("--rounds", type=int, default=1)
-    parser.add_argument("--max-evals", type=int, default=defaults.max_evals)
-    parser.add_argument("--background-samples", type=int, default=defaults.background_samples)
+    parser.add_argument("--threads", type=int, nargs="+", default=[defaults.torch_threads, 2])
+    estimator = defaults.second_estimator
+    parser.add_argument("--max-evals", type=int, default=estimator.max_evals)
+    parser.add_argument("--background-samples", type=int, default=estimator.background_samples)
     args = parser.parse_args()
 
     model, background, states = episodes(args.horizon)
     second = {"max_evals": args.max_evals, "background_samples": args.background_samples}
-    tiny = states[:2]
-    compile_s, _ = timed(explain.permutation_attributions, model, background, tiny, max_evals=50)
-    deep_s, perm_s = [], []
-    for _ in range(args.rounds):
-        seconds, deep = timed(explain.deep_attributions, model, background, states)
-        deep_s.append(seconds)
-        seconds, perm = timed(explain.permutation_attributions, model, background, states, **second)
+    compile_s, _ = timed(explain.permutation_attributions, model, background, states[:2], max_evals=50)
+    deep_s: dict[int, list[float]] = {n: [] for n in args.threads}
+    perm_s: list[float] = []
+    for _ in range(args.rounds):  # rounds alternate the estimators, so drift in the machine hits all alike
+        for threads in args.threads:
+            with explain.torch_threads(threads):
+                seconds, deep = timed(explain.deep_attributions, model, background, states)
+            deep_s[threads].append(seconds)
+        with explain.torch_threads(defaults.torch_threads):
+            seconds, perm = timed(explain.permutation_attributions, model, background, states, **second)
         perm_s.append(seconds)
     agreement = explain.rank_agreement(deep, perm)
+    deep_median = {n: float(np.median(times)) for n, times in deep_s.items()}
+    stage_deep_s = deep_median.get(defaults.torch_threads, min(deep_median.values()))
     result = {
         "steps": len(states),
         "background_states": len(background),
-        "torch_threads": torch.get_num_threads(),
-        "deep_s": float(np.median(deep_s)),
+        "deep_s_by_threads": deep_median,
+        "deep_s": stage_deep_s,
         "permutation_s": float(np.median(perm_s)),
         "permutation_first_call_compile_s": compile_s,
         "permutation": second,
@@ -84,17 +93,22 @@ def main() -> None:
         "permutation_additivity_error": perm.additivity_error,
         "importance_spearman_min": min(a["importance_spearman"] for a in agreement.values()),
         "deep_target_s": TARGET_DEEP_S,
-        "deep_meets_target": float(np.median(deep_s)) < TARGET_DEEP_S,
+        "deep_meets_target": stage_deep_s < TARGET_DEEP_S,
+        "load_average_1min": os.getloadavg()[0],
     }
     print(f"explain one {len(states)}-step episode against {len(background)} background states")
-    print(f"{'estimator':<36} {'seconds':>8} {'additivity error':>17}")
-    print(f"{'DeepExplainer':<36} {result['deep_s']:>8.2f} {deep.additivity_error:>17.2e}")
-    label = f"PermutationExplainer ({args.max_evals} evals, {args.background_samples} bg)"
-    print(f"{label:<36} {result['permutation_s']:>8.2f} {perm.additivity_error:>17.2e}")
-    print(f"{'  + numba compile, first call only':<36} {compile_s:>8.2f}")
+    print(f"{'estimator':<44} {'seconds':>8} {'additivity error':>17}")
+    for threads, seconds in deep_median.items():
+        label = f"DeepExplainer, {threads} torch thread(s)"
+        print(f"{label:<44} {seconds:>8.2f} {deep.additivity_error:>17.2e}")
+    label = f"PermutationExplainer, {args.max_evals} evals x {args.background_samples} bg"
+    print(f"{label:<44} {result['permutation_s']:>8.2f} {perm.additivity_error:>17.2e}")
+    print(f"{'  + numba compile, first call per process':<44} {compile_s:>8.2f}")
     print(f"importance-ranking agreement, min over actions: {result['importance_spearman_min']:.3f}")
     verdict = "met" if result["deep_meets_target"] else "NOT met"
-    print(f"DeepExplainer target < {TARGET_DEEP_S:.0f} s: {verdict}")
+    stage = f"the stage's {defaults.torch_threads} thread(s)"
+    print(f"DeepExplainer at {stage}, target < {TARGET_DEEP_S:.0f} s: {verdict}")
+    print(f"load average (1 min) at the end: {result['load_average_1min']:.2f} on {os.cpu_count()} cores")
     print(json.dumps(result))
 
 

@@ -43,6 +43,9 @@ class ExplainParams(BaseModel):
     background_episodes: list[Annotated[int, Field(ge=0)]] | None = None  # None: all the other episodes
     second_estimator: SecondEstimatorParams = SecondEstimatorParams()
     top_k: Annotated[int, Field(ge=1)] = 6  # features labelled in the force plots
+    # DeepExplainer runs one small backward pass per step and action: on a busy machine a second torch
+    # thread mostly waits (benchmarks/explain_speed.py measures both)
+    torch_threads: Annotated[int, Field(ge=1)] = 1
 
     @model_validator(mode="after")
     def _background_is_not_explained(self) -> ExplainParams:
