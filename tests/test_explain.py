@@ -289,3 +289,16 @@ def test_a_deploy_run_without_episodes_is_refused(store):
     assert client.list_artifacts(run.info.run_id) == []
     with pytest.raises(WorkflowError, match="needs a deploy stage"):
         run_explain_stage(ExplainParams(), [])
+
+
+def test_the_stage_command_says_a_bad_index_in_one_line_and_exits_2(store):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    args = ["stage", "explain", "--run-id", store["parent"], "--tracking-uri", store["uri"]]
+    result = CliRunner().invoke(app, [*args, "-S", "explain.explained_episode=5"])
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.exit_code == 2 and len(lines) == 1, result.output
+    assert f"explained_episode 5: deploy run {store['deploy']} has episodes 0-4" in lines[0]
+    assert _explain_runs(store)[0].info.status == "FAILED"
