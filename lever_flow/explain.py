@@ -126,8 +126,9 @@ def permutation_attributions(
     background_samples: int = 100,
     seed: int = 0,
 ) -> Attributions:
-    """PermutationExplainer attributions with the same background (every row, features masked
-    independently): model-agnostic Shapley estimates whose sums match the outputs exactly."""
+    """PermutationExplainer attributions on the same background (at most ``background_samples`` of its
+    rows, drawn by shap; features masked independently): model-agnostic Shapley estimates from
+    ``max_evals`` model evaluations per step, whose sums match the outputs exactly."""
 
     def predict(x: np.ndarray) -> np.ndarray:
         return _outputs(model, x)
@@ -154,10 +155,11 @@ def rank_agreement(a: Attributions, b: Attributions) -> dict[str, dict[str, floa
         # features neither estimator credits (constant over background and episode) would agree trivially
         used = (a.importance[:, k] > 0) | (b.importance[:, k] > 0)
         ranking = _spearman(a.importance[used, k], b.importance[used, k])
-        per_step = [_spearman(a.values[t, used, k], b.values[t, used, k]) for t in range(len(a.values))]
+        per_step = np.array([_spearman(x[used, k], y[used, k]) for x, y in zip(a.values, b.values)])
+        defined = per_step[np.isfinite(per_step)]
         agreement[action] = {
             "importance_spearman": ranking,
-            "per_step_spearman_median": float(np.nanmedian(per_step)) if any(np.isfinite(per_step)) else 0.0,
+            "per_step_spearman_median": float(np.median(defined)) if len(defined) else float("nan"),
         }
     return agreement
 
