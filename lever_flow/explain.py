@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import shap
@@ -19,6 +20,7 @@ from torch import nn
 
 from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.agent.networks import StatePolicy
+from lever_flow.workflow.schema import Masker
 
 DEEP = "deep"  # DeepExplainer (DeepLIFT rescale on a reference distribution), the paper's estimator
 PERMUTATION = "permutation"  # shap's model-agnostic PermutationExplainer, interventional Shapley values
@@ -125,16 +127,22 @@ def permutation_attributions(
     max_evals: int = 500,
     background_samples: int = 100,
     seed: int = 0,
+    masker: Masker = "independent",
 ) -> Attributions:
     """PermutationExplainer attributions on the same background (at most ``background_samples`` of its
-    rows, drawn by shap; features masked independently): model-agnostic Shapley estimates from
-    ``max_evals`` model evaluations per step, whose sums match the outputs exactly."""
+    rows, drawn by shap): model-agnostic estimates from ``max_evals`` model evaluations per step, whose
+    sums match the outputs exactly. ``masker``: see ``schema.Masker``."""
 
     def predict(x: np.ndarray) -> np.ndarray:
         return _outputs(model, x)
 
-    masker = shap.maskers.Independent(background, max_samples=background_samples)
-    explainer = shap.PermutationExplainer(predict, masker, seed=seed)
+    if masker == "independent":
+        masking = shap.maskers.Independent(background, max_samples=background_samples)
+    elif masker == "correlation":
+        masking = shap.maskers.Partition(background, max_samples=background_samples, clustering="correlation")
+    else:
+        raise ValueError(f"masker {masker!r}: expected one of {', '.join(get_args(Masker))}")
+    explainer = shap.PermutationExplainer(predict, masking, seed=seed)
     explanation = explainer(states, max_evals=max_evals, silent=True)
     base = np.asarray(explanation.base_values, dtype=np.float64).reshape(len(states), -1)
     return Attributions(
@@ -142,7 +150,7 @@ def permutation_attributions(
         expected=base[0],
         states=np.asarray(states),
         outputs=predict(states).reshape(len(states), -1),
-        estimator=PERMUTATION,
+        estimator=PERMUTATION if masker == "independent" else f"{PERMUTATION}-{masker}",
     )
 
 

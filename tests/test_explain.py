@@ -47,12 +47,13 @@ def test_a_linear_policy_gets_its_exact_shapley_values_from_both_estimators():
     assert np.allclose(deep.values, exact, atol=1e-5)
     assert np.allclose(deep.expected, w @ background.mean(0) + b, atol=1e-5)
     assert deep.additivity_error < 1e-5
-    second = explain.permutation_attributions(
-        linear, background, states, max_evals=100, background_samples=len(background)
-    )
-    assert np.allclose(second.values, exact, atol=1e-5) and second.additivity_error < 1e-5
-    agreement = explain.rank_agreement(deep, second)
-    assert all(a["importance_spearman"] == pytest.approx(1.0) for a in agreement.values())
+    for masker in ("independent", "correlation"):  # Shapley and Owen values agree on an additive model
+        second = explain.permutation_attributions(
+            linear, background, states, max_evals=100, background_samples=len(background), masker=masker
+        )
+        assert np.allclose(second.values, exact, atol=1e-5) and second.additivity_error < 1e-5
+        agreement = explain.rank_agreement(deep, second)
+        assert all(a["importance_spearman"] == pytest.approx(1.0) for a in agreement.values())
 
 
 def _agent(hidden_sizes: tuple[int, ...], states: np.ndarray, seed: int = 0) -> Agent:
@@ -208,7 +209,8 @@ def test_the_stage_reproduces_the_known_answer_and_logs_everything(store):
     names = {p.name for p in local.iterdir()}
     assert {
         "shap_values.npz",
-        "shap_values_permutation.npz",
+        "shap_values_second.npz",
+        "importance_second.png",
         "importance.png",
         "correlation.csv",
         "correlation.png",

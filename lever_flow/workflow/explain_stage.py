@@ -22,7 +22,7 @@ from lever_flow.workflow.schema import ExplainParams
 
 OUTPUT = Path(KINDS["explain"].output)  # DeepExplainer's attributions, the artefact handed downstream
 EXPLAIN_DIR, SHAP_VALUES = OUTPUT.parent.as_posix(), OUTPUT.name
-SECOND_SHAP_VALUES = "shap_values_permutation.npz"
+SECOND_SHAP_VALUES = "shap_values_second.npz"  # the second estimator's (its name inside)
 RECORDING = "attributions.rrd"
 
 
@@ -47,7 +47,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
                 policy,
                 background,
                 states,
-                **params.second_estimator.model_dump(),  # max_evals, background_samples, seed
+                **params.second_estimator.model_dump(),  # masker, max_evals, background_samples, seed
             )
         agreement = explain.rank_agreement(deep, second)
         correlation = explain.feature_correlation(background)
@@ -129,7 +129,7 @@ def _write_outputs(
         explain_plots.force_over_time(deep, a, out / f"force_{action}.png", top_k=params.top_k)
         explain_plots.force_html(deep, a, out / f"force_{action}.html")
     explain_plots.importance_bars(deep, out / "importance.png")
-    explain_plots.importance_bars(second, out / f"importance_{second.estimator}.png")
+    explain_plots.importance_bars(second, out / "importance_second.png")
     with open(out / "correlation.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["feature", *deep.feature_names])

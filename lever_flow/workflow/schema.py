@@ -26,10 +26,17 @@ class TrainParams(BaseModel):
     eval_episodes: Annotated[int, Field(ge=1)] = 100  # held-out seeded episodes scored after training
 
 
+# how the second estimator masks features: one by one (Shapley values, the independence DeepExplainer
+# assumes), or in the hierarchy of the background's feature correlations, so that correlated features
+# enter coalitions together (Owen values)
+Masker = Literal["independent", "correlation"]
+
+
 class SecondEstimatorParams(BaseModel):
     """shap's model-agnostic PermutationExplainer, run beside DeepExplainer on the same background."""
 
     model_config = ConfigDict(extra="forbid")
+    masker: Masker = "independent"
     max_evals: Annotated[int, Field(ge=50)] = 500  # model evaluations per explained step
     background_samples: Annotated[int, Field(ge=1)] = 100  # background rows each evaluation averages
     seed: int = 0
