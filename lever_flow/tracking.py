@@ -20,6 +20,8 @@ METRIC_DEPLOY_SUCCESS = "deploy/success_rate"
 METRIC_DEPLOY_FINAL_ERROR = "deploy/final_error_mean"
 METRIC_DEPLOY_CONTROL_HZ = "deploy/control_hz"  # achieved control rate: 1 / mean step period
 METRIC_DEPLOY_WORST_PERIOD = "deploy/worst_period"  # s: the longest step period
+METRIC_EXPLAIN_ADDITIVITY = "explain/additivity_error"  # DeepExplainer: max |sum(SHAP) + E[f] - f(x)|
+METRIC_EXPLAIN_AGREEMENT = "explain/rank_agreement"  # + "/<action>": Spearman, DeepExplainer vs second
 
 
 def tag(name: str) -> str:

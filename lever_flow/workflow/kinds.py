@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel
 
-from lever_flow.workflow.schema import DeployParams, TrainParams
+from lever_flow.workflow.schema import DeployParams, ExplainParams, TrainParams
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,9 @@ KINDS: dict[str, StageKind] = {
         "lever_flow.workflow.deploy_stage:run_deploy_stage",
         output="episodes/episodes.json",
         hardware=True,
+    ),
+    "explain": StageKind(
+        ExplainParams, "lever_flow.workflow.explain_stage:run_explain_stage", "explain/shap_values.npz"
     ),
 }
 
