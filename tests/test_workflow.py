@@ -65,7 +65,7 @@ def test_the_smoke_workflow_makes_a_parent_run_with_a_child_per_stage(smoke):
     assert parent.info.status == "FINISHED" and parent.data.tags["lever_flow.workflow"] == "smoke"
     children = [r for r in runs_of(cwd) if r.data.tags.get("mlflow.parentRunId") == run_id]
     stages = {r.data.tags["lever_flow.stage"]: r for r in children}
-    assert set(stages) == {"pretrain", "finetune", "deploy"}
+    assert set(stages) == {"pretrain", "finetune", "deploy", "explain"}
     assert all(
         r.info.status == "FINISHED" and r.info.experiment_id == parent.info.experiment_id for r in children
     )
@@ -221,11 +221,12 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
         "pretrain: train",
         "finetune: train <- pretrain",
         "deploy: deploy <- finetune",
+        "explain: explain <- deploy",
     ]
     assert not (tmp_path / "mlflow.db").exists()
 
 
-def test_the_paper_workflow_is_valid_and_refuses_stage_kinds_not_built_yet(tmp_path):
+def test_the_paper_workflow_is_valid(tmp_path):
     plan = lever_flow(tmp_path, "run", str(ROOT / "workflows" / "paper.yaml"), "--dry-run")
     assert plan.returncode == 0
     assert plan.stdout.splitlines() == [
@@ -234,8 +235,6 @@ def test_the_paper_workflow_is_valid_and_refuses_stage_kinds_not_built_yet(tmp_p
         "deploy: deploy <- finetune",
         "explain: explain <- deploy",
     ]
-    result = lever_flow(tmp_path, "run", str(ROOT / "workflows" / "paper.yaml"))
-    assert result.returncode == 2 and "'explain' is not available" in result.stderr
     assert not (tmp_path / "mlflow.db").exists()
 
 

@@ -1,6 +1,6 @@
 # The paper's graph with tiny budgets: checks the whole pipeline in well under two minutes.
 name: smoke
-description: pretrain (PyBullet) -> finetune (MuJoCo) -> deploy (emulator), tiny budgets
+description: pretrain (PyBullet) -> finetune (MuJoCo) -> deploy (emulator) -> explain (SHAP), tiny budgets
 stages:
   pretrain:
     kind: train
@@ -26,3 +26,8 @@ stages:
         - {start: home, lever_angle: 0.5, goal: -0.3}
         - {start: home, lever_angle: -0.4, goal: 0.4, lever_position: [0.2, 0.05]}
       task: {horizon: 10}
+  explain:
+    kind: explain
+    needs: [deploy]
+    params:
+      second_estimator: {max_evals: 100, background_samples: 10}

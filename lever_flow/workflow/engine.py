@@ -172,7 +172,12 @@ def run_workflow(
         for name in order:
             stage = workflow.stages[name]
             params = loaded.stage_params(name)
-            hashes[name] = stage_hash(stage.kind, params, [hashes[n] for n in stage.needs], code)
+            # a hardware stage's results are new every run: what depends on them is keyed by that run
+            inputs = [
+                outcomes[n].run_id if KINDS[workflow.stages[n].kind].hardware and n in outcomes else hashes[n]
+                for n in stage.needs
+            ]
+            hashes[name] = stage_hash(stage.kind, params, inputs, code)
             keep = name in done and name not in force and name != only
             if keep or (only is not None and name != only):
                 if name in done:
