@@ -1,7 +1,9 @@
 """What a stage logs about the episodes it reviews (evaluation or deployment), into the active MLflow run.
 
 Under ``<artifact_dir>/``: ``episode_<i>.npz`` (the ``EpisodeRecord``, which the explain stage reads),
-``steps.csv`` (every step of every episode) and ``episodes.json`` (initial conditions and results).
+``steps.csv`` (every step of every episode), ``episodes.json`` (summary, initial conditions and results),
+``initial_conditions.csv`` (the paper's table), ``errors.png`` and ``trajectory.png`` (the paper's
+figures) and ``recordings/episode_<i>.rrd`` (one Rerun recording per episode).
 """
 
 from __future__ import annotations
@@ -14,17 +16,25 @@ from pathlib import Path
 import mlflow
 
 from envs.task import ACTION_NAMES, STATE_NAMES
-from lever_flow.episodes import EpisodeRecord, summary
+from lever_flow.episode_plots import error_plot, trajectory_plot
+from lever_flow.episodes import GOAL_ANGLE, LEVER_ANGLE, EpisodeRecord, summary
+from lever_flow.recording import RERUN_APP_ID as RERUN_APP_ID  # re-exported: stages read them here
+from lever_flow.recording import STEP_TIMELINE as STEP_TIMELINE
+from lever_flow.recording import record_episode
 
 # where stages log their reviewed episodes: a train stage's evaluation, a deploy stage's episodes
 TEST_EPISODES_DIR = "test_episodes"
 DEPLOY_EPISODES_DIR = "episodes"
-RERUN_APP_ID = "lever-flow"
-STEP_TIMELINE = "step"  # the Rerun timeline every per-step value is logged on
+RECORDINGS_DIR = "recordings"  # under an episode folder
 
 
 def episode_file(index: int) -> str:
     return f"episode_{index}.npz"
+
+
+def recording_file(index: int) -> str:
+    """An episode's Rerun recording, relative to its episode folder."""
+    return f"{RECORDINGS_DIR}/episode_{index}.rrd"
 
 
 def recording_id(run_id: str, artifact_dir: str, index: int) -> str:
@@ -33,12 +43,36 @@ def recording_id(run_id: str, artifact_dir: str, index: int) -> str:
     return f"{run_id}/{artifact_dir}/{index}"
 
 
+def initial_conditions_table(records: list[EpisodeRecord]) -> list[dict]:
+    """The paper's table of test episodes: |theta_start - theta_goal|, the initial end-effector-to-handle
+    distance, and how each episode ended."""
+    return [
+        {
+            "episode": i,
+            **r.initial_conditions,
+            "lever_angle": float(r.states[0, LEVER_ANGLE]),
+            "goal": float(r.states[0, GOAL_ANGLE]),
+            "final_error": r.final_error,
+            "success": r.success,
+        }
+        for i, r in enumerate(records)
+    ]
+
+
 def log_episodes(records: list[EpisodeRecord], artifact_dir: str) -> dict[str, float]:
     """Log ``records`` under ``artifact_dir`` of the active run; returns their summary metrics."""
+    if not records:
+        raise ValueError("log_episodes needs at least one episode")
+    run = mlflow.active_run()
+    if run is None:
+        raise RuntimeError("log_episodes logs into the active MLflow run, and there is none")
+    run_id = run.info.run_id
     with tempfile.TemporaryDirectory() as workdir:
         out = Path(workdir)
+        (out / RECORDINGS_DIR).mkdir()
         for i, record in enumerate(records):
             record.save(out / episode_file(i))
+            record_episode(record, out / recording_file(i), recording_id(run_id, artifact_dir, i))
         with open(out / "steps.csv", "w", newline="") as f:
             writer = csv.writer(f)
             writer.writerow(["episode", "step", "time", *STATE_NAMES, *ACTION_NAMES, "reward", "error"])
@@ -47,18 +81,16 @@ def log_episodes(records: list[EpisodeRecord], artifact_dir: str) -> dict[str, f
                     action = r.actions[t] if t < len(r.actions) else [""] * len(ACTION_NAMES)
                     reward = r.rewards[t] if t < len(r.rewards) else ""
                     writer.writerow([i, t, f"{r.times[t]:.4f}", *r.states[t], *action, reward, r.errors[t]])
-        table = [
-            {
-                "episode": i,
-                **r.initial_conditions,
-                "final_error": r.final_error,
-                "success": r.success,
-                "options": r.options,
-            }
-            for i, r in enumerate(records)
-        ]
+        table = initial_conditions_table(records)
+        with open(out / "initial_conditions.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(table[0]))
+            writer.writeheader()
+            writer.writerows(table)
+        episodes = [{**row, "options": r.options} for row, r in zip(table, records)]
         metrics = summary(records)
-        (out / "episodes.json").write_text(json.dumps({"summary": metrics, "episodes": table}, indent=2))
+        (out / "episodes.json").write_text(json.dumps({"summary": metrics, "episodes": episodes}, indent=2))
+        error_plot(records, out / "errors.png")
+        trajectory_plot(records, out / "trajectory.png")
         mlflow.log_artifacts(workdir, artifact_path=artifact_dir)
     return metrics
 
