@@ -216,6 +216,38 @@ def ui(
 
 
 @app.command()
+def view(
+    run_id: Annotated[str, typer.Argument(help="A workflow run, or one stage's run.")],
+    stage: Annotated[
+        str | None, typer.Option(help="Stage of a workflow run [default: the last with recordings].")
+    ] = None,
+    episode: Annotated[int, typer.Option(min=0, help="Episode of the stage's reviewed episodes.")] = 0,
+    viewer: Annotated[
+        bool, typer.Option(help="Open the Rerun viewer (without a display: only print the file's path).")
+    ] = True,
+    tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
+) -> None:
+    """Open an episode's Rerun recording (3D replay beside its time series) in the Rerun viewer."""
+    import os
+
+    import mlflow
+
+    from lever_flow import tracking
+    from lever_flow.viewer import RecordingNotFound, find_recording
+
+    tracking.configure(tracking_uri)
+    try:
+        stage_run, artifact_path = find_recording(run_id, stage, episode)
+    except RecordingNotFound as error:
+        _fail(str(error))
+    path = mlflow.artifacts.download_artifacts(run_id=stage_run, artifact_path=artifact_path)
+    typer.echo(path)
+    if viewer and (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
+        os.execv(rerun, [rerun, path])
+
+
+@app.command()
 def runs(
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
     limit: Annotated[int, typer.Option(min=1, help="Most recent workflow runs to list.")] = 10,

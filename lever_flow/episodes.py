@@ -134,6 +134,11 @@ def run_episode(
     )
 
 
+def run_episodes(env: LeverEnv, policy: torch.nn.Module, seeds: list[int]) -> list[EpisodeRecord]:
+    """One episode of ``policy`` per seed (initial conditions sampled from the seed)."""
+    return [run_episode(env, policy, seed=seed) for seed in seeds]
+
+
 def summary(records: list[EpisodeRecord]) -> dict[str, float]:
     """Success rate and final-error statistics over ``records``."""
     errors = np.array([r.final_error for r in records])

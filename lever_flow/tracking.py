@@ -15,7 +15,10 @@ DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; arte
 TAG_PREFIX = "lever_flow."
 # metric names, one place (the workflow logs them, `lever-flow runs` reads them)
 METRIC_TRAIN_SUCCESS = "train/success_rate"
-METRIC_EVAL_SUCCESS = "eval/success_rate"
+EVAL_PREFIX = "eval/"  # + a key of ``episodes.summary``: the held-out episodes after training
+METRIC_EVAL_SUCCESS = EVAL_PREFIX + "success_rate"
+METRIC_ZERO_SHOT_SUCCESS = EVAL_PREFIX + "zero_shot_success_rate"  # the same episodes before fine-tuning
+TEST_PREFIX = "test/"  # + a key of ``episodes.summary``: the paper's five test episodes
 
 
 def tag(name: str) -> str:

@@ -83,7 +83,7 @@ def check_output(upstream: Upstream) -> None:
         )
 
 
-def _finished_stages(parent_run_id: str) -> dict[str, str]:
+def finished_stages(parent_run_id: str) -> dict[str, str]:
     """Stages of a workflow run that finished: stage -> the run holding its results."""
     children = mlflow.search_runs(
         search_all_experiments=True,
@@ -136,7 +136,7 @@ def run_workflow(
     done: dict[str, str] = {}
     if resume_run_id is not None:
         _workflow_run(resume_run_id, workflow.name)
-        done = _finished_stages(resume_run_id)
+        done = finished_stages(resume_run_id)
         if only is not None:
             missing = [need for need in workflow.stages[only].needs if need not in done]
             if missing:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import tempfile
@@ -14,20 +15,29 @@ from mlflow.models import ModelSignature
 from mlflow.types import Schema, TensorSpec
 
 from envs import env_class
-from envs.task import ACTION_SIZE, STATE_SIZE
+from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow import tracking
-from lever_flow.agent.train import HELD_OUT_SEED, Agent, EpochMetrics, evaluate, train
+from lever_flow.agent.train import HELD_OUT_SEED, Agent, EpochMetrics, train
+from lever_flow.episodes import run_episode, run_episodes, summary
+from lever_flow.review import TEST_EPISODES_DIR, log_episodes
 from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
 from lever_flow.workflow.schema import TrainParams
 
 CHECKPOINT = KINDS["train"].output  # artefact path of a train stage's checkpoint
 
 
+def held_out_seeds(agent_seed: int, episodes: int) -> list[int]:
+    """Seeds of the held-out evaluation episodes (before and after fine-tuning alike)."""
+    return [HELD_OUT_SEED + agent_seed * 10_000 + i for i in range(episodes)]
+
+
 def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, float]:
-    """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model."""
+    """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model,
+    then the held-out evaluation and the paper's five test episodes (plots, table, Rerun recordings)."""
     config = params.agent
     task = dataclasses.replace(params.task, grasp_start_probability=config.grasp_start_probability)
     make_env = functools.partial(env_class(params.backend), task)
+    seeds = held_out_seeds(config.seed, params.eval_episodes)
     with tempfile.TemporaryDirectory() as workdir:
         agent = None
         start_from = upstream_of_kind(upstream, "train")
@@ -37,6 +47,9 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             )
             agent = Agent.fine_tune_from(checkpoint, config)
             mlflow.set_tag(tracking.tag("init_from"), start_from.run_id)
+            with contextlib.closing(make_env()) as env:
+                zero_shot = summary(run_episodes(env, agent.state_policy(), seeds))
+            mlflow.log_metric(tracking.METRIC_ZERO_SHOT_SUCCESS, zero_shot["success_rate"], step=0)
         path = Path(workdir) / "agent.pt"
 
         def log_epoch(metrics: EpochMetrics, agent: Agent) -> None:
@@ -55,15 +68,18 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
 
         result = train(make_env, config, agent=agent, on_epoch=log_epoch)
         agent = result.agent
-        env = make_env()
-        seeds = [HELD_OUT_SEED + config.seed * 10_000 + i for i in range(params.eval_episodes)]
-        success = evaluate(agent.policy, env, seeds)
-        env.close()
-        mlflow.log_metric(tracking.METRIC_EVAL_SUCCESS, success, step=agent.epoch)
         agent.save(path)
         mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
         log_policy(agent)
-    return {tracking.METRIC_EVAL_SUCCESS: success}
+    policy = agent.state_policy()
+    with contextlib.closing(make_env()) as env:
+        held_out = summary(run_episodes(env, policy, seeds))
+        # the paper's test episodes fix the initial conditions; the seed fixes any randomised dynamics
+        test = [run_episode(env, policy, seed=i, options=o) for i, o in enumerate(PAPER_TEST_EPISODES)]
+    mlflow.log_metrics({tracking.EVAL_PREFIX + k: v for k, v in held_out.items()}, step=agent.epoch)
+    test_summary = log_episodes(test, TEST_EPISODES_DIR)
+    mlflow.log_metrics({tracking.TEST_PREFIX + k: v for k, v in test_summary.items()}, step=agent.epoch)
+    return {tracking.METRIC_EVAL_SUCCESS: held_out["success_rate"]}
 
 
 POLICY_SIGNATURE = ModelSignature(

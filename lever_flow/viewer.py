@@ -1,0 +1,66 @@
+"""Which Rerun recording ``lever-flow view`` opens: a workflow or stage run, a stage, an episode."""
+
+from __future__ import annotations
+
+import mlflow
+
+from lever_flow import tracking
+from lever_flow.review import DEPLOY_EPISODES_DIR, RECORDINGS_DIR, TEST_EPISODES_DIR, recording_file
+from lever_flow.workflow.engine import finished_stages
+
+EPISODE_DIRS = (DEPLOY_EPISODES_DIR, TEST_EPISODES_DIR)  # a stage's reviewed episodes, deploy's first
+
+
+class RecordingNotFound(LookupError):
+    """The run, stage or episode asked for has no recording; the message says which."""
+
+
+def _recordings(run_id: str) -> tuple[str, list[str]] | None:
+    """The episode folder of a stage run that holds recordings, and their artefact paths."""
+    client = mlflow.MlflowClient()
+    for folder in EPISODE_DIRS:
+        files = [a.path for a in client.list_artifacts(run_id, f"{folder}/{RECORDINGS_DIR}")]
+        if files:
+            return folder, files
+    return None
+
+
+def find_recording(run_id: str, stage: str | None = None, episode: int = 0) -> tuple[str, str]:
+    """(run id, artefact path) of episode ``episode``'s recording. ``run_id`` is a stage run or a workflow
+    run; of a workflow run, ``stage`` picks the stage (default: the last finished stage with recordings)."""
+    try:
+        run = mlflow.get_run(run_id)
+    except mlflow.exceptions.MlflowException:
+        raise RecordingNotFound(f"no run {run_id!r} in {mlflow.get_tracking_uri()}") from None
+    if tracking.tag("workflow") in run.data.tags:
+        stages = finished_stages(run_id)
+        if stage is not None:
+            if stage not in stages:
+                known = ", ".join(stages) or "none"
+                raise RecordingNotFound(
+                    f"workflow run {run_id!r} has no finished stage {stage!r} (finished: {known})"
+                )
+            candidates = [(stage, stages[stage])]
+        else:
+            candidates = list(reversed(stages.items()))
+    else:
+        name = run.data.tags.get(tracking.tag("stage"), run.info.run_name)
+        if stage is not None and name != stage:
+            raise RecordingNotFound(f"run {run_id!r} is the run of stage {name!r}, not {stage!r}")
+        candidates = [(name, run.data.tags.get(tracking.tag("cached_from"), run_id))]
+    for name, stage_run in candidates:
+        found = _recordings(stage_run)
+        if found is None:
+            continue
+        folder, files = found
+        path = f"{folder}/{recording_file(episode)}"
+        if path not in files:
+            raise RecordingNotFound(
+                f"stage {name!r} (run {stage_run}) has no episode {episode} "
+                f"(it recorded episodes 0-{len(files) - 1})"
+            )
+        return stage_run, path
+    if len(candidates) == 1:
+        name, stage_run = candidates[0]
+        raise RecordingNotFound(f"stage {name!r} (run {stage_run}) has no Rerun recordings")
+    raise RecordingNotFound(f"workflow run {run_id!r} has no stage with Rerun recordings")

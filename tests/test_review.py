@@ -1,0 +1,118 @@
+"""Reviewed episodes in MLflow: the paper's table and figures, and a Rerun recording per episode that the
+Rerun CLI itself verifies."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.image
+import mlflow
+import numpy as np
+import pytest
+import torch
+
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.oracle import OracleController
+from envs.task import PAPER_TEST_EPISODES
+from lever_flow.episode_plots import gripper_changes
+from lever_flow.episodes import run_episode
+from lever_flow.recording import arm_points
+from lever_flow.review import TEST_EPISODES_DIR, log_episodes, recording_id
+
+RERUN = Path(sys.executable).parent / "rerun"
+
+
+class OraclePolicy(torch.nn.Module):
+    """The scripted expert behind the state -> action interface policies have (one per episode)."""
+
+    def __init__(self):
+        super().__init__()
+        self.oracle = OracleController()
+
+    def forward(self, state):
+        s = state[0].numpy()
+        action = self.oracle({"observation": s[:19], "desired_goal": s[19:]})
+        return torch.as_tensor(action, dtype=torch.float32).unsqueeze(0)
+
+
+@pytest.fixture(scope="module")
+def records():
+    env = LeverMuJoCoEnv()
+    yield [run_episode(env, OraclePolicy(), options=o) for o in PAPER_TEST_EPISODES]
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def logged(records, tmp_path_factory):
+    """The five test episodes logged into a run of a temporary store, and that run's artefact folder."""
+    root = tmp_path_factory.mktemp("review")
+    mlflow.set_tracking_uri(f"sqlite:///{root / 'mlflow.db'}")
+    experiment = mlflow.create_experiment("review", artifact_location=str(root / "mlruns"))
+    with mlflow.start_run(experiment_id=experiment) as run:
+        metrics = log_episodes(records, TEST_EPISODES_DIR)
+    folder = mlflow.artifacts.download_artifacts(run_id=run.info.run_id, artifact_path=TEST_EPISODES_DIR)
+    return run.info.run_id, Path(folder), metrics
+
+
+def test_every_episode_has_a_rerun_recording_that_verifies_under_its_run(logged):
+    run_id, folder, _ = logged
+    files = sorted((folder / "recordings").glob("*.rrd"))
+    assert [f.name for f in files] == [f"episode_{i}.rrd" for i in range(len(PAPER_TEST_EPISODES))]
+    verify = subprocess.run([RERUN, "rrd", "verify", *files], capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run(
+        [RERUN, "rrd", "print", "--verbose", files[2]], capture_output=True, text=True, timeout=60
+    )
+    contents = printed.stdout + printed.stderr
+    assert recording_id(run_id, TEST_EPISODES_DIR, 2) in contents
+    for entity in ("/world/arm/links", "/world/lever/handle", "/world/goal", "/episode/lever/error"):
+        assert entity in contents, entity
+    assert "/episode/action/gripper" in contents and "/episode/reward" in contents
+
+
+def test_the_paper_figures_are_images(logged):
+    _, folder, _ = logged
+    for name in ("errors.png", "trajectory.png"):
+        image = matplotlib.image.imread(folder / name)
+        assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 200, name
+        assert image[..., :3].std() > 0.05, f"{name} is blank"
+
+
+def test_the_initial_conditions_table_holds_the_paper_gaps_and_the_results(logged, records):
+    _, folder, metrics = logged
+    with open(folder / "initial_conditions.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["episode"]) for r in rows] == list(range(5))
+    gaps = [abs(o["lever_angle"] - o["goal"]) for o in PAPER_TEST_EPISODES]
+    assert [float(r["start_goal_gap"]) for r in rows] == pytest.approx(gaps, abs=1e-3)
+    distances = [float(r["ee_lever_distance"]) for r in rows]
+    assert all(0.05 < d < 0.2 for d in distances) and max(distances) in (distances[0], distances[4])
+    assert [r["success"] for r in rows] == [str(r.success) for r in records]
+    episodes = json.loads((folder / "episodes.json").read_text())
+    assert episodes["summary"] == metrics and metrics["success_rate"] == 1.0  # the oracle solves them
+    assert [e["start_goal_gap"] for e in episodes["episodes"]] == pytest.approx(gaps, abs=1e-3)
+
+
+def test_the_drawn_arm_reaches_where_the_simulator_had_the_end_effector(records):
+    record = records[0]
+    tips = np.array([arm_points(state[:4])[-1] for state in record.states])
+    assert np.abs(tips - record.end_effector).max() < 1e-3
+
+
+def test_gripper_changes_are_the_oracle_closing_on_the_handle_then_letting_go(records):
+    for record in records:
+        changes = gripper_changes(record)
+        assert changes[0][1] is False  # starts open at home: the first change closes
+        assert all(a[1] != b[1] for a, b in zip(changes, changes[1:]))
+        for t, opened in changes:
+            assert (record.actions[t, 3] >= 0) == opened
+
+
+def test_log_episodes_refuses_without_an_active_run_or_episodes(records):
+    assert mlflow.active_run() is None
+    with pytest.raises(RuntimeError, match="active MLflow run"):
+        log_episodes(records[:1], TEST_EPISODES_DIR)
+    with pytest.raises(ValueError, match="at least one episode"):
+        log_episodes([], TEST_EPISODES_DIR)
