@@ -103,6 +103,83 @@ def test_the_finetune_stage_starts_from_the_pretrain_policy(smoke):
     assert finetune.data.tags["lever_flow.init_from"] == stages["pretrain"].info.run_id
     assert finetune.data.params["finetune.backend"] == "mujoco"
     assert finetune.data.params["finetune.agent.lr_actor"] == "0.0008"
+    assert 0 <= finetune.data.metrics["eval/zero_shot_success_rate"] <= 1
+    assert "eval/zero_shot_success_rate" not in stages["pretrain"].data.metrics  # nothing to start from
+
+
+def test_every_train_stage_reviews_the_paper_test_episodes(smoke):
+    cwd, run_id, _ = smoke
+    c = client(cwd)
+    for stage in ("pretrain", "finetune"):
+        run = stage_run(cwd, run_id, stage)
+        for name in ("eval/final_error_mean", "eval/final_error_max", "test/success_rate"):
+            assert name in run.data.metrics, (stage, name)
+        logged = {a.path for a in c.list_artifacts(run.info.run_id, "test_episodes")}
+        for name in (
+            "errors.png",
+            "trajectory.png",
+            "initial_conditions.csv",
+            "episodes.json",
+            "episode_4.npz",
+        ):
+            assert f"test_episodes/{name}" in logged, (stage, name)
+        recordings = [a.path for a in c.list_artifacts(run.info.run_id, "test_episodes/recordings")]
+        assert recordings == [f"test_episodes/recordings/episode_{i}.rrd" for i in range(5)], stage
+
+
+def headless_view(cwd: Path, *args: str):
+    """``lever-flow view`` with no display (it prints where the recording is instead of opening it), run
+    in-process on the smoke store: a fresh interpreter per call would cost seconds of imports."""
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    uri = f"sqlite:///{cwd / 'mlflow.db'}"
+    no_display = {"DISPLAY": None, "WAYLAND_DISPLAY": None}
+    return CliRunner().invoke(app, ["view", *args, "--tracking-uri", uri], env=no_display)
+
+
+def stage_run(cwd: Path, run_id: str, stage: str):
+    """The latest run of ``stage`` in workflow run ``run_id``."""
+    return next(
+        r
+        for r in sorted(runs_of(cwd), key=lambda r: -r.info.start_time)
+        if r.data.tags.get("lever_flow.stage") == stage and r.data.tags.get("mlflow.parentRunId") == run_id
+    )
+
+
+def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monkeypatch):
+    cwd, run_id, _ = smoke
+    monkeypatch.chdir(cwd)
+    finetune, pretrain = (stage_run(cwd, run_id, s).info.run_id for s in ("finetune", "pretrain"))
+    # a workflow run opens its last stage's first episode unless --stage and --episode say otherwise
+    for args, stage, episode in [
+        ((run_id,), finetune, 0),
+        ((run_id, "--stage", "pretrain", "--episode", "4"), pretrain, 4),
+    ]:
+        result = headless_view(cwd, *args)
+        assert result.exit_code == 0, result.output
+        path = Path(result.stdout.strip().splitlines()[-1])
+        assert path.is_file() and path.name == f"episode_{episode}.rrd"
+        printed = subprocess.run(
+            [str(BIN / "rerun"), "rrd", "print", str(path)], capture_output=True, text=True
+        )
+        assert printed.returncode == 0 and f"{stage}/test_episodes/{episode}" in printed.stdout
+
+
+def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke, monkeypatch):
+    cwd, run_id, _ = smoke
+    monkeypatch.chdir(cwd)
+    pretrain = stage_run(cwd, run_id, "pretrain").info.run_id
+    for args, message in [
+        (("0123abcd",), "no run '0123abcd'"),
+        ((run_id, "--stage", "ghost"), "has no finished stage 'ghost'"),
+        ((pretrain, "--episode", "7"), "has no episode 7 (it recorded episodes 0-4)"),  # a stage's own run
+    ]:
+        result = headless_view(cwd, *args)
+        lines = [line for line in result.stderr.splitlines() if line.strip()]
+        assert result.exit_code == 2 and len(lines) == 1 and message in lines[0], result.output
+        assert result.stdout == ""
 
 
 def test_the_logged_policy_loads_and_maps_the_state_to_actions(smoke, monkeypatch):
