@@ -53,11 +53,8 @@ def blueprint() -> rrb.Blueprint:
 
 
 def _to_world(rho_z: np.ndarray, heading: float) -> np.ndarray:
-    """Points (rho, z) of the arm plane at joint1 = ``heading`` in the robot base frame (as in FK)."""
-    rho_z = np.atleast_2d(rho_z)
-    offset = _BASE_TOP[0]
-    along = rho_z[:, 0] - offset
-    return np.stack([offset + along * math.cos(heading), along * math.sin(heading), rho_z[:, 1]], axis=1)
+    """Points (rho, z) of the arm plane at joint1 = ``heading`` in the robot base frame."""
+    return np.array([kinematics.from_arm_plane(rho, z, heading) for rho, z in np.atleast_2d(rho_z)])
 
 
 def arm_points(joints: np.ndarray) -> np.ndarray:
