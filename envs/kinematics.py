@@ -48,11 +48,7 @@ def planar_points(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
 def forward_kinematics(q: np.ndarray) -> np.ndarray:
     """End-effector position (x, y, z) in the robot base frame for joints 1–4 (rad)."""
     rho, z = planar_points(np.asarray(q, dtype=float))[3]
-    return from_arm_plane(rho, z, float(q[0]))
-
-
-def from_arm_plane(rho: float, z: float, heading: float) -> np.ndarray:
-    """A point (rho, z) of the arm plane at joint1 = ``heading`` as (x, y, z) in the base frame."""
+    heading = float(q[0])
     # joint1's origin is offset 0.012 m along x *before* the rotation: the plane's rho axis starts there
     offset = _J1.xyz[0]
     rho_from_axis = rho - offset

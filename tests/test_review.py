@@ -15,11 +15,12 @@ import torch
 
 from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.oracle import OracleController
-from envs.task import PAPER_TEST_EPISODES
+from envs.params import ARM, END_EFFECTOR_LINK, LEVER
+from envs.task import PAPER_TEST_EPISODES, handle_position
 from lever_flow.episode_plots import gripper_changes
 from lever_flow.episodes import run_episode
-from lever_flow.recording import arm_points
 from lever_flow.review import TEST_EPISODES_DIR, log_episodes, recording_id
+from lever_flow.scene import arm_poses, lever_poses, shapes
 
 RERUN = Path(sys.executable).parent / "rerun"
 
@@ -67,7 +68,7 @@ def test_every_episode_has_a_rerun_recording_that_verifies_under_its_run(logged)
     )
     contents = printed.stdout + printed.stderr
     assert recording_id(run_id, TEST_EPISODES_DIR, 2) in contents
-    for entity in ("/world/arm/links", "/world/lever/handle", "/world/goal", "/episode/lever/error"):
+    for entity in ("/world/arm/links", "/world/lever/links/spheres", "/world/goal", "/episode/lever/error"):
         assert entity in contents, entity
     assert "/episode/action/gripper" in contents and "/episode/reward" in contents
 
@@ -95,10 +96,21 @@ def test_the_initial_conditions_table_holds_the_paper_gaps_and_the_results(logge
     assert [e["start_goal_gap"] for e in episodes["episodes"]] == pytest.approx(gaps, abs=1e-3)
 
 
-def test_the_drawn_arm_reaches_where_the_simulator_had_the_end_effector(records):
-    record = records[0]
-    tips = np.array([arm_points(state[:4])[-1] for state in record.states])
-    assert np.abs(tips - record.end_effector).max() < 1e-3
+def test_the_drawn_arm_and_lever_are_where_the_simulator_had_them(records):
+    for record in records[:2]:
+        lever = record.states[0, 12:15]
+        heading = float(record.states[0, 0])
+        for t in (0, 50, len(record.states) - 1):
+            state = record.states[t]
+            hand = arm_poses(state)[END_EFFECTOR_LINK][1]
+            assert np.linalg.norm(hand - record.end_effector[t]) < 1e-3
+            handle = shapes(LEVER, lever_poses(lever, float(state[18]))).sphere_centers
+            assert np.allclose(handle, [handle_position(lever, heading, float(state[18]))], atol=1e-6)
+        # the fingers stand apart as far as the recorded finger joints say
+        scene = shapes(ARM, arm_poses(record.states[0]))
+        fingers = np.array(scene.box_centers[-2:])
+        expected = 2 * ARM.joint("gripper_left_joint").xyz[1] + record.states[0, 4] + record.states[0, 5]
+        assert np.linalg.norm(fingers[0] - fingers[1]) == pytest.approx(expected, abs=1e-6)
 
 
 def test_gripper_changes_are_the_oracle_closing_on_the_handle_then_letting_go(records):
