@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mlflow
 
 from lever_flow import tracking
@@ -25,9 +27,17 @@ def _recordings(run_id: str) -> tuple[str, list[str]] | None:
     return None
 
 
+def _missing_sqlite_store(uri: str) -> bool:
+    """A SQLite store that does not exist yet (MLflow would create it just to find nothing)."""
+    prefix = "sqlite:///"
+    return uri.startswith(prefix) and not Path(uri.removeprefix(prefix)).is_file()
+
+
 def find_recording(run_id: str, stage: str | None = None, episode: int = 0) -> tuple[str, str]:
     """(run id, artefact path) of episode ``episode``'s recording. ``run_id`` is a stage run or a workflow
     run; of a workflow run, ``stage`` picks the stage (default: the last finished stage with recordings)."""
+    if _missing_sqlite_store(mlflow.get_tracking_uri()):
+        raise RecordingNotFound(f"no run {run_id!r}: there is no MLflow store at {mlflow.get_tracking_uri()}")
     try:
         run = mlflow.get_run(run_id)
     except mlflow.exceptions.MlflowException:

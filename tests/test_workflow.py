@@ -127,14 +127,14 @@ def test_every_train_stage_reviews_the_paper_test_episodes(smoke):
         assert recordings == [f"test_episodes/recordings/episode_{i}.rrd" for i in range(5)], stage
 
 
-def headless_view(cwd: Path, *args: str):
+def headless_view(cwd: Path, *args: str, store: str = "mlflow.db"):
     """``lever-flow view`` with no display (it prints where the recording is instead of opening it), run
     in-process on the smoke store: a fresh interpreter per call would cost seconds of imports."""
     from typer.testing import CliRunner
 
     from cli import app
 
-    uri = f"sqlite:///{cwd / 'mlflow.db'}"
+    uri = f"sqlite:///{cwd / store}"
     no_display = {"DISPLAY": None, "WAYLAND_DISPLAY": None}
     return CliRunner().invoke(app, ["view", *args, "--tracking-uri", uri], env=no_display)
 
@@ -180,6 +180,9 @@ def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke, monkeypatc
         lines = [line for line in result.stderr.splitlines() if line.strip()]
         assert result.exit_code == 2 and len(lines) == 1 and message in lines[0], result.output
         assert result.stdout == ""
+    missing = headless_view(cwd, run_id, store="elsewhere.db")
+    assert missing.exit_code == 2 and "there is no MLflow store at" in missing.stderr
+    assert not (cwd / "elsewhere.db").exists()
 
 
 def test_the_logged_policy_loads_and_maps_the_state_to_actions(smoke, monkeypatch):
