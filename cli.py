@@ -287,7 +287,11 @@ def runs(
             metrics = child.data.metrics if source is None else mlflow.get_run(source).data.metrics
             headline = "  ".join(
                 f"{k} {metrics[k]:.2f}"
-                for k in (tracking.METRIC_EVAL_SUCCESS, tracking.METRIC_TRAIN_SUCCESS)
+                for k in (
+                    tracking.METRIC_EVAL_SUCCESS,
+                    tracking.METRIC_ZERO_SHOT_SUCCESS,
+                    tracking.METRIC_TRAIN_SUCCESS,
+                )
                 if k in metrics
             )
             state = "CACHED" if source else child.info.status
