@@ -156,11 +156,12 @@ def stage_run(cwd: Path, run_id: str, stage: str):
 def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monkeypatch):
     cwd, run_id, _ = smoke
     monkeypatch.chdir(cwd)
-    finetune, pretrain = (stage_run(cwd, run_id, s).info.run_id for s in ("finetune", "pretrain"))
-    # a workflow run opens its last stage's first episode unless --stage and --episode say otherwise
-    for args, stage, episode in [
-        ((run_id,), finetune, 0),
-        ((run_id, "--stage", "pretrain", "--episode", "4"), pretrain, 4),
+    deploy, pretrain = (stage_run(cwd, run_id, s).info.run_id for s in ("deploy", "pretrain"))
+    # a workflow run opens the first episode of its last stage with recordings unless --stage and
+    # --episode say otherwise
+    for args, stage, folder, episode in [
+        ((run_id,), deploy, "episodes", 0),
+        ((run_id, "--stage", "pretrain", "--episode", "4"), pretrain, "test_episodes", 4),
     ]:
         result = headless_view(cwd, *args)
         assert result.exit_code == 0, result.output
@@ -169,7 +170,7 @@ def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monke
         printed = subprocess.run(
             [str(BIN / "rerun"), "rrd", "print", str(path)], capture_output=True, text=True
         )
-        assert printed.returncode == 0 and f"{stage}/test_episodes/{episode}" in printed.stdout
+        assert printed.returncode == 0 and f"{stage}/{folder}/{episode}" in printed.stdout
 
 
 def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke, monkeypatch):
