@@ -1,4 +1,4 @@
-# The two commands of the README: `make run` and `make test`. Each installs the project into .venv first
+# The two commands of the README: `make run` (the paper workflow) and `make test`. Each installs the project into .venv first
 # when pyproject.toml is newer than the last install (and is near-instant otherwise).
 PYTHON ?= python3
 VENV := .venv
@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 run: $(STAMP)
-	$(BIN)/lever-flow oracle --episodes 10
+	$(BIN)/lever-flow run workflows/paper.yaml
 
 test: $(STAMP)
 	$(BIN)/ruff check .
