@@ -17,9 +17,11 @@ import copy
 import functools
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+from transfer import pretrained_file
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
@@ -87,6 +89,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--epochs", type=int, default=AgentConfig.epochs)
     parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument(
+        "--save",
+        type=Path,
+        default=Path("benchmarks/.cache/transfer"),
+        help="where each seed's trained agent is saved (benchmarks/transfer.py fine-tunes from there)",
+    )
     args = parser.parse_args()
 
     runs = []
@@ -97,6 +105,8 @@ def main() -> None:
         start = time.perf_counter()
         result = train(make_env, config, progress=True)
         wall = time.perf_counter() - start
+        args.save.mkdir(parents=True, exist_ok=True)
+        result.agent.save(args.save / pretrained_file(seed, args.epochs))
         env = make_env()
         seeds = [HELD_OUT_SEED + 1000 * seed + i for i in range(args.eval_episodes)]
         held_out = evaluate(result.agent.policy, env, seeds)

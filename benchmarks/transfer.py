@@ -50,9 +50,14 @@ def env_factory(params: TrainParams, randomised: bool | None = None):
     return functools.partial(env_class(params.backend), task)
 
 
+def pretrained_file(seed: int, epochs: int) -> str:
+    """A pretrained agent's file in the cache (``train_pybullet.py --save`` writes the same)."""
+    return f"pretrain_seed{seed}_epochs{epochs}.pt"
+
+
 def pretrained(seed: int, epochs: int, cache: Path) -> tuple[Path, float]:
     """The seed's pretrained checkpoint (cached) and the seconds it took to train (0 when cached)."""
-    path = cache / f"pretrain_seed{seed}_epochs{epochs}.pt"
+    path = cache / pretrained_file(seed, epochs)
     if path.is_file():
         return path, 0.0
     params = stage_params("pretrain", [f"agent.seed={seed}", f"agent.epochs={epochs}"])
