@@ -284,24 +284,26 @@ def view(
     ] = True,
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
 ) -> None:
-    """Open an episode's Rerun recording (3D replay beside its time series) in the Rerun viewer."""
+    """Open an episode's Rerun recording (3D replay beside its time series) in the Rerun viewer; for an
+    explain stage, the explained episode with its SHAP attributions on the same timeline."""
     import os
 
     import mlflow
 
     from lever_flow import tracking
-    from lever_flow.viewer import RecordingNotFound, find_recording
+    from lever_flow.viewer import RecordingNotFound, find_recordings
 
     tracking.configure(tracking_uri)
     try:
-        stage_run, artifact_path = find_recording(run_id, stage, episode)
+        recordings = find_recordings(run_id, stage, episode)
     except RecordingNotFound as error:
         _fail(str(error))
-    path = mlflow.artifacts.download_artifacts(run_id=stage_run, artifact_path=artifact_path)
-    typer.echo(path)
+    paths = [mlflow.artifacts.download_artifacts(run_id=r, artifact_path=a) for r, a in recordings]
+    for path in paths:
+        typer.echo(path)
     if viewer and (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
-        os.execv(rerun, [rerun, path])
+        os.execv(rerun, [rerun, *paths])
 
 
 @app.command()
@@ -342,16 +344,7 @@ def runs(
         for child in sorted(children, key=lambda run: run.info.start_time):
             source = child.data.tags.get(tracking.tag("cached_from"))
             metrics = child.data.metrics if source is None else mlflow.get_run(source).data.metrics
-            headline = "  ".join(
-                f"{k} {metrics[k]:.2f}"
-                for k in (
-                    tracking.METRIC_EVAL_SUCCESS,
-                    tracking.METRIC_ZERO_SHOT_SUCCESS,
-                    tracking.METRIC_TRAIN_SUCCESS,
-                    tracking.METRIC_DEPLOY_SUCCESS,
-                )
-                if k in metrics
-            )
+            headline = "  ".join(f"{k} {metrics[k]:.3g}" for k in tracking.HEADLINE_METRICS if k in metrics)
             state = "CACHED" if source else child.info.status
             typer.echo(
                 f"    {child.data.tags.get(tracking.tag('stage'), child.info.run_name):<12} {state:<9} "

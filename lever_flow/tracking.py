@@ -25,6 +25,15 @@ METRIC_DEPLOY_CONTROL_HZ = "deploy/control_hz"  # achieved control rate: 1 / mea
 METRIC_DEPLOY_WORST_PERIOD = "deploy/worst_period"  # s: the longest step period
 METRIC_EXPLAIN_ADDITIVITY = "explain/additivity_error"  # DeepExplainer: max |sum(SHAP) + E[f] - f(x)|
 METRIC_EXPLAIN_AGREEMENT = "explain/rank_agreement"  # + "/<action>": Spearman, DeepExplainer vs second
+# what `lever-flow runs` shows of each stage run, where the run has it
+HEADLINE_METRICS = (
+    METRIC_EVAL_SUCCESS,
+    METRIC_ZERO_SHOT_SUCCESS,
+    METRIC_TRAIN_SUCCESS,
+    METRIC_DEPLOY_SUCCESS,
+    METRIC_DEPLOY_CONTROL_HZ,
+    METRIC_EXPLAIN_ADDITIVITY,
+)
 
 
 def tag(name: str) -> str:

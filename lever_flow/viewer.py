@@ -33,9 +33,25 @@ def _missing_sqlite_store(uri: str) -> bool:
     return uri.startswith(prefix) and not Path(uri.removeprefix(prefix)).is_file()
 
 
-def find_recording(run_id: str, stage: str | None = None, episode: int = 0) -> tuple[str, str]:
-    """(run id, artefact path) of episode ``episode``'s recording. ``run_id`` is a stage run or a workflow
-    run; of a workflow run, ``stage`` picks the stage (default: the last finished stage with recordings)."""
+def _explanation(run_id: str) -> list[tuple[str, str]] | None:
+    """An explain run's attributions recording and the replay of the episode it explains (one recording id:
+    Rerun opens them as one), or None for a run of another kind."""
+    if mlflow.get_run(run_id).data.tags.get(tracking.tag("kind")) != "explain":
+        return None
+    from lever_flow.workflow.explain_stage import CHECKS, EXPLAIN_DIR, RECORDING
+
+    try:
+        checks = mlflow.artifacts.load_dict(f"runs:/{run_id}/{EXPLAIN_DIR}/{CHECKS}")
+    except mlflow.exceptions.MlflowException:
+        return None
+    replay = f"{DEPLOY_EPISODES_DIR}/{recording_file(checks['explained_episode'])}"
+    return [(checks["deploy_run"], replay), (run_id, f"{EXPLAIN_DIR}/{RECORDING}")]
+
+
+def find_recordings(run_id: str, stage: str | None = None, episode: int = 0) -> list[tuple[str, str]]:
+    """(run id, artefact path) of the recordings to open: episode ``episode``'s, or for an explain stage the
+    explained episode's replay and its attributions. ``run_id`` is a stage run or a workflow run; of a
+    workflow run, ``stage`` picks the stage (default: the last finished stage with episode recordings)."""
     if _missing_sqlite_store(mlflow.get_tracking_uri()):
         raise RecordingNotFound(f"no run {run_id!r}: there is no MLflow store at {mlflow.get_tracking_uri()}")
     try:
@@ -58,6 +74,10 @@ def find_recording(run_id: str, stage: str | None = None, episode: int = 0) -> t
         if stage is not None and name != stage:
             raise RecordingNotFound(f"run {run_id!r} is the run of stage {name!r}, not {stage!r}")
         candidates = [(name, run.data.tags.get(tracking.tag("cached_from"), run_id))]
+    if len(candidates) == 1:
+        explanation = _explanation(candidates[0][1])
+        if explanation is not None:
+            return explanation
     for name, stage_run in candidates:
         found = _recordings(stage_run)
         if found is None:
@@ -69,7 +89,7 @@ def find_recording(run_id: str, stage: str | None = None, episode: int = 0) -> t
                 f"stage {name!r} (run {stage_run}) has no episode {episode} "
                 f"(it recorded episodes 0-{len(files) - 1})"
             )
-        return stage_run, path
+        return [(stage_run, path)]
     if len(candidates) == 1:
         name, stage_run = candidates[0]
         raise RecordingNotFound(f"stage {name!r} (run {stage_run}) has no Rerun recordings")

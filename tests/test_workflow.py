@@ -173,6 +173,21 @@ def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monke
         assert printed.returncode == 0 and f"{stage}/{folder}/{episode}" in printed.stdout
 
 
+def test_view_of_an_explain_stage_opens_the_explained_replay_with_its_attributions(smoke, monkeypatch):
+    cwd, run_id, _ = smoke
+    monkeypatch.chdir(cwd)
+    deploy = stage_run(cwd, run_id, "deploy").info.run_id
+    result = headless_view(cwd, run_id, "--stage", "explain")
+    assert result.exit_code == 0, result.output
+    replay, attributions = (Path(line) for line in result.stdout.strip().splitlines()[-2:])
+    assert replay.name == "episode_0.rrd" and attributions.name == "attributions.rrd"
+    for path in (replay, attributions):  # one recording id: the viewer shows them as one recording
+        printed = subprocess.run(
+            [str(BIN / "rerun"), "rrd", "print", str(path)], capture_output=True, text=True
+        )
+        assert printed.returncode == 0 and f"{deploy}/episodes/0" in printed.stdout
+
+
 def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke, monkeypatch):
     cwd, run_id, _ = smoke
     monkeypatch.chdir(cwd)
@@ -252,6 +267,7 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
     assert again.returncode == 0, again.stderr[-2000:]
     assert "pretrain: cached" in again.stdout and "finetune: running" in again.stdout
     assert "deploy: running" in again.stdout  # a hardware stage is never cached
+    assert "explain: running" in again.stdout  # ...nor what depends on its fresh episodes
     listing = lever_flow(cwd, "runs")
     assert listing.returncode == 0 and "CACHED" in listing.stdout and "smoke" in listing.stdout
 

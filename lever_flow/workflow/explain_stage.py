@@ -24,6 +24,7 @@ OUTPUT = Path(KINDS["explain"].output)  # DeepExplainer's attributions, the arte
 EXPLAIN_DIR, SHAP_VALUES = OUTPUT.parent.as_posix(), OUTPUT.name
 SECOND_SHAP_VALUES = "shap_values_second.npz"  # the second estimator's (its name inside)
 RECORDING = "attributions.rrd"
+CHECKS = "checks.json"  # which deploy run and episode were explained, and the checks' figures
 
 
 def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[str, float]:
@@ -65,7 +66,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         out = Path(workdir) / EXPLAIN_DIR
         out.mkdir()
         _write_outputs(out, params, deep, second, correlation)
-        (out / "checks.json").write_text(json.dumps(_plain_json(checks), indent=2))
+        (out / CHECKS).write_text(json.dumps(_plain_json(checks), indent=2))
         episode = recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
         save_recording(deep, out / RECORDING, episode)
         mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)  # all of it, once everything is written
