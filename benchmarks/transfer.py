@@ -117,7 +117,7 @@ def main() -> None:
         print(f"seed {seed} done (pretrain {pretrain_s:.0f} s, fine-tune {seconds})", flush=True)
 
     conditions = list(runs[0]["results"])
-    print(f"\n{'policy':<24}" + "".join(f"{f'MuJoCo {e}':>22}" for e in EVAL_ENVS))
+    print(f"\n{'policy':<24}" + "".join(f"{f'MuJoCo {e}':>26}" for e in EVAL_ENVS))
     medians: dict[str, dict[str, float]] = {}
     for condition in conditions:
         medians[condition] = {}
@@ -127,7 +127,7 @@ def main() -> None:
             error = [r["results"][condition][env]["final_error_median"] for r in runs]
             medians[condition][env] = float(np.median(success))
             cells.append(f"{' '.join(f'{s:.2f}' for s in success):>14} ({np.median(error):.3f})")
-        print(f"{condition:<24}" + "".join(f"{c:>22}" for c in cells))
+        print(f"{condition:<24}" + "".join(f"{c:>26}" for c in cells))
     print("cells: success per seed (median final error, rad)")
     for env in EVAL_ENVS:
         change = medians["fine-tuned randomised"][env] - medians["fine-tuned nominal"][env]
