@@ -243,3 +243,24 @@ def test_on_the_real_arm_the_operator_places_the_lever_and_the_reset_waits_for_t
 def test_an_emulator_that_cannot_start_says_why():
     with pytest.raises(HardwareError, match="the emulator did not start: error: --fault: fault 'boom'"):
         EmulatorProcess(CONFIG, faults=("boom",))
+
+
+def test_a_lost_status_packet_is_asked_again_not_taken_for_a_silent_servo(monkeypatch):
+    with EmulatorProcess(CONFIG) as emulator:
+        c = emulator.config
+        bus = DynamixelBus(c.dynamixel_port, c.dynamixel_baud, c.servo_ids, xm430.SERVO_NAMES)
+        try:
+            real, lost = bus._packets.readRx, []
+
+            def loses_the_first_answer(port, servo_id, length):
+                if not lost:  # as the SDK's reader ends a timed-out read: the port is free again
+                    lost.append(servo_id)
+                    port.is_using = False
+                    return [], sdk.COMM_RX_TIMEOUT, 0
+                return real(port, servo_id, length)
+
+            monkeypatch.setattr(bus._packets, "readRx", loses_the_first_answer)
+            positions, _ = bus.read_state()
+            assert lost == [c.servo_ids[0]] and np.all(np.isfinite(positions))
+        finally:
+            bus.close()

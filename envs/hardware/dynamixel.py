@@ -15,6 +15,10 @@ import serial
 from envs.hardware import xm430
 from envs.hardware.errors import HardwareError, port_problem
 
+# A lost or late status packet happens on any bus (and on a loaded emulator): a sync read is tried this many
+# times before a servo counts as silent; at the SDK's 34 ms timeout that is ~0.1 s, two control periods.
+SYNC_READ_ATTEMPTS = 3
+
 
 class DynamixelBus:
     """The servos ``ids`` (named ``names``) on ``port``; positions in rad, velocities in rad/s."""
@@ -88,7 +92,18 @@ class DynamixelBus:
         return problems
 
     def read_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """Present positions (rad) and velocities (rad/s) of all servos, in one sync read."""
+        """Present positions (rad) and velocities (rad/s) of all servos, in one sync read (retried when a
+        status packet is lost; a servo's error byte is never retried away)."""
+        for attempt in range(SYNC_READ_ATTEMPTS):
+            try:
+                return self._sync_read()
+            except _LostStatus as lost:
+                if attempt == SYNC_READ_ATTEMPTS - 1:
+                    raise HardwareError(str(lost)) from None
+                self._port.clearPort()  # drop what is left of the late answers before asking again
+        raise AssertionError("unreachable")
+
+    def _sync_read(self) -> tuple[np.ndarray, np.ndarray]:
         count = len(self.ids)
         result = self._packets.syncReadTx(
             self._port, xm430.STATE_ADDRESS, xm430.STATE_LENGTH, list(self.ids), count, False
@@ -100,6 +115,9 @@ class DynamixelBus:
         positions, velocities = np.zeros(count), np.zeros(count)
         for i, servo_id in enumerate(self.ids):  # the SDK's reader, keeping each servo's error byte
             data, result, error = self._packets.readRx(self._port, servo_id, xm430.STATE_LENGTH)
+            if result != sdk.COMM_SUCCESS:
+                reason = self._packets.getTxRxResult(result)
+                raise _LostStatus(f"{self._servo(servo_id)} does not answer sync read: {reason}")
             self._check(servo_id, result, error, "sync read")
             raw = bytes(data)
             velocities[i] = xm430.signed32(int.from_bytes(raw[0:4], "little")) * xm430.VELOCITY_UNIT
@@ -122,3 +140,7 @@ class DynamixelBus:
     def close(self) -> None:
         if self._port.is_open:
             self._port.closePort()
+
+
+class _LostStatus(Exception):
+    """A servo's status packet did not arrive in time (the message names the servo)."""
