@@ -153,6 +153,13 @@ def stage_run(cwd: Path, run_id: str, stage: str):
     )
 
 
+def rrd_print(path: Path) -> str:
+    """What ``rerun rrd print`` says of a recording (its store info holds the recording id)."""
+    printed = subprocess.run([str(BIN / "rerun"), "rrd", "print", str(path)], capture_output=True, text=True)
+    assert printed.returncode == 0, printed.stderr
+    return printed.stdout
+
+
 def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monkeypatch):
     cwd, run_id, _ = smoke
     monkeypatch.chdir(cwd)
@@ -167,10 +174,7 @@ def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monke
         assert result.exit_code == 0, result.output
         path = Path(result.stdout.strip().splitlines()[-1])
         assert path.is_file() and path.name == f"episode_{episode}.rrd"
-        printed = subprocess.run(
-            [str(BIN / "rerun"), "rrd", "print", str(path)], capture_output=True, text=True
-        )
-        assert printed.returncode == 0 and f"{stage}/{folder}/{episode}" in printed.stdout
+        assert f"{stage}/{folder}/{episode}" in rrd_print(path)
 
 
 def test_view_of_an_explain_stage_opens_the_explained_replay_with_its_attributions(smoke, monkeypatch):
@@ -182,10 +186,7 @@ def test_view_of_an_explain_stage_opens_the_explained_replay_with_its_attributio
     replay, attributions = (Path(line) for line in result.stdout.strip().splitlines()[-2:])
     assert replay.name == "episode_0.rrd" and attributions.name == "attributions.rrd"
     for path in (replay, attributions):  # one recording id: the viewer shows them as one recording
-        printed = subprocess.run(
-            [str(BIN / "rerun"), "rrd", "print", str(path)], capture_output=True, text=True
-        )
-        assert printed.returncode == 0 and f"{deploy}/episodes/0" in printed.stdout
+        assert f"{deploy}/episodes/0" in rrd_print(path)
 
 
 def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke, monkeypatch):
