@@ -161,7 +161,7 @@ def test_the_watchdog_ends_the_episode_and_leaves_the_torque_off(fault, message,
 
 CTRL_C_SCRIPT = textwrap.dedent(
     """
-    import sys, torch
+    import signal, sys, torch
     from envs.hardware.robot import HardwareConfig
     from envs.hardware.sim import hardware_env
     from envs.task import PAPER_TEST_EPISODES, TaskConfig
@@ -171,6 +171,8 @@ CTRL_C_SCRIPT = textwrap.dedent(
         def forward(self, state):
             return torch.zeros(state.shape[0], 4)
 
+    # Ctrl-C as in a terminal, also when the suite runs in the background (where SIGINT starts ignored)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     env = hardware_env(HardwareConfig(dynamixel_port=sys.argv[1], lever_port=sys.argv[2]), TaskConfig(), True)
     print("running", flush=True)
     try:
