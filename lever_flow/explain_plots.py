@@ -96,8 +96,7 @@ def importance_bars(attributions: Attributions, path: str | Path) -> None:
 def correlation_heatmap(corr: np.ndarray, names: tuple[str, ...], path: str | Path) -> None:
     """The background's feature correlation matrix; constant features (undefined) in grey."""
     fig, ax = plt.subplots(figsize=(8, 7))
-    cmap = plt.get_cmap("RdBu_r").copy()
-    cmap.set_bad("lightgrey")
+    cmap = plt.get_cmap("RdBu_r").with_extremes(bad="lightgrey")
     image = ax.imshow(np.ma.masked_invalid(corr), cmap=cmap, vmin=-1, vmax=1)
     ax.set_xticks(range(len(names)), names, rotation=90, fontsize=7)
     ax.set_yticks(range(len(names)), names, fontsize=7)
