@@ -70,7 +70,7 @@ class EpisodeRecord:
             rewards=self.rewards,
             end_effector=self.end_effector,
             times=self.times,
-            options=json.dumps(_jsonable(self.options)),
+            options=json.dumps(plain_json(self.options)),
             threshold=self.threshold,
             state_names=np.array(STATE_NAMES),
             action_names=np.array(ACTION_NAMES),
@@ -90,13 +90,16 @@ class EpisodeRecord:
             )
 
 
-def _jsonable(value):
+def plain_json(value):
+    """Plain JSON values: numpy arrays as lists, numpy scalars as numbers, a NaN float as null."""
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {k: plain_json(v) for k, v in value.items()}
     if isinstance(value, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in value]
+        return [plain_json(v) for v in value]
     if isinstance(value, np.generic):
-        return value.item()
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
     return value
 
 

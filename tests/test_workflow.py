@@ -312,22 +312,11 @@ def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, m
     assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
 
 
-def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
-    result = lever_flow(tmp_path, "run", str(SMOKE), "--dry-run")
+@pytest.mark.parametrize("workflow", [SMOKE, ROOT / "workflows" / "paper.yaml"], ids=["smoke", "paper"])
+def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, workflow):
+    result = lever_flow(tmp_path, "run", str(workflow), "--dry-run")
     assert result.returncode == 0
     assert result.stdout.splitlines() == [
-        "pretrain: train",
-        "finetune: train <- pretrain",
-        "deploy: deploy <- finetune",
-        "explain: explain <- deploy",
-    ]
-    assert not (tmp_path / "mlflow.db").exists()
-
-
-def test_the_paper_workflow_is_valid(tmp_path):
-    plan = lever_flow(tmp_path, "run", str(ROOT / "workflows" / "paper.yaml"), "--dry-run")
-    assert plan.returncode == 0
-    assert plan.stdout.splitlines() == [
         "pretrain: train",
         "finetune: train <- pretrain",
         "deploy: deploy <- finetune",

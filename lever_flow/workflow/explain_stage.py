@@ -14,6 +14,7 @@ import numpy as np
 
 from lever_flow import explain, explain_plots, tracking
 from lever_flow.agent.train import Agent
+from lever_flow.episodes import plain_json
 from lever_flow.explain_rerun import save_recording
 from lever_flow.review import DEPLOY_EPISODES_DIR, load_episodes, recording_id
 from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
@@ -66,7 +67,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         out = Path(workdir) / EXPLAIN_DIR
         out.mkdir()
         _write_outputs(out, params, deep, second, correlation)
-        (out / CHECKS).write_text(json.dumps(_plain_json(checks), indent=2))
+        (out / CHECKS).write_text(json.dumps(plain_json(checks), indent=2))
         episode = recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
         save_recording(deep, out / RECORDING, episode)
         mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)  # all of it, once everything is written
@@ -137,14 +138,3 @@ def _write_outputs(
         for name, row in zip(deep.feature_names, correlation):
             writer.writerow([name, *(f"{v:.4f}" if np.isfinite(v) else "" for v in row)])
     explain_plots.correlation_heatmap(correlation, deep.feature_names, out / "correlation.png")
-
-
-def _plain_json(value):
-    """Plain JSON: numpy scalars as numbers, an undefined (NaN) correlation or agreement as null."""
-    if isinstance(value, dict):
-        return {k: _plain_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain_json(v) for v in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
-    return value
