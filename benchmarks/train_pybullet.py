@@ -27,7 +27,7 @@ from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.networks import Actor, Critic
-from lever_flow.agent.train import HELD_OUT_SEED, evaluate, train
+from lever_flow.agent.train import adam, evaluate, held_out_seeds, train
 
 
 def bare_update_seconds(config: AgentConfig, repeats: int = 100) -> float:
@@ -35,8 +35,10 @@ def bare_update_seconds(config: AgentConfig, repeats: int = 100) -> float:
     torch.set_num_threads(config.torch_threads)
     actor, critic = Actor(19, 1, 4, config.hidden_sizes), Critic(19, 1, 4, config.hidden_sizes)
     actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
-    actor_opt = torch.optim.Adam(actor.parameters(), config.lr_actor)
-    critic_opt = torch.optim.Adam(critic.parameters(), config.lr_critic)
+    actor_opt, critic_opt = (
+        adam(actor.parameters(), config.lr_actor),
+        adam(critic.parameters(), config.lr_critic),
+    )
     b = config.batch_size
     obs, goal, action, reward, next_obs = (
         torch.randn(b, 19),
@@ -52,7 +54,9 @@ def bare_update_seconds(config: AgentConfig, repeats: int = 100) -> float:
             target = target.clamp(*config.target_clip)
         critic_loss = (critic(obs, goal, action) - target).square().mean()
         pi = actor(obs, goal)
+        critic.requires_grad_(False)  # the actor's loss moves the actor only
         actor_loss = -critic(obs, goal, pi).mean() + config.action_l2 * pi.square().mean()
+        critic.requires_grad_(True)
         critic_opt.zero_grad()
         actor_opt.zero_grad()
         (critic_loss + actor_loss).backward()
@@ -107,10 +111,10 @@ def main() -> None:
         wall = time.perf_counter() - start
         args.save.mkdir(parents=True, exist_ok=True)
         result.agent.save(args.save / pretrained_file(seed, args.epochs))
-        env = make_env()
-        seeds = [HELD_OUT_SEED + 1000 * seed + i for i in range(args.eval_episodes)]
-        held_out = evaluate(result.agent.policy, env, seeds)
-        env.close()
+        envs = [make_env() for _ in range(10)]
+        held_out = evaluate(result.agent.policy, envs, held_out_seeds(seed, args.eval_episodes))
+        for env in envs:
+            env.close()
         history = result.history
         runs.append(
             {

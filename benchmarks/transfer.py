@@ -24,11 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from envs import env_class
-from lever_flow.agent.train import Agent, train
+from lever_flow.agent.train import Agent, held_out_seeds, train
 from lever_flow.episodes import run_episodes, summary
 from lever_flow.workflow.loader import load_workflow
 from lever_flow.workflow.schema import TrainParams
-from lever_flow.workflow.train_stage import held_out_seeds
 
 PAPER = Path(__file__).resolve().parent.parent / "workflows" / "paper.yaml"
 EVAL_ENVS = ("nominal", "randomised")  # MuJoCo without / with dynamics randomisation

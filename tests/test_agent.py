@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from lever_flow.agent import exploration
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.normalizer import Normalizer
-from lever_flow.agent.train import Agent, make_agent, train
+from lever_flow.agent.train import Agent, evaluate, make_agent, train
 
 TINY = AgentConfig(
     hidden_sizes=(64, 64),
@@ -132,6 +132,17 @@ def test_learns_the_tiny_goal_env_within_seconds(algorithm):
     result = train(PointGoalEnv, dataclasses.replace(TINY, algorithm=algorithm), progress=False)
     assert result.history[-1].success_rate >= 0.9, [m.success_rate for m in result.history]
     assert result.history[0].success_rate < 0.5  # it was learnt, not given
+
+
+def test_evaluation_side_by_side_scores_each_seed_as_alone():
+    def along_x_only(observation, goal):  # reaches the goals level with the start, misses the others
+        x = ((goal - observation)[..., :1] / PointGoalEnv.step_size).clamp(-1, 1)
+        return torch.cat([x, torch.zeros_like(x)], -1)
+
+    seeds = list(range(20))
+    alone = [evaluate(along_x_only, [PointGoalEnv()], [seed]) for seed in seeds]
+    assert 0 < sum(alone) < len(seeds)
+    assert evaluate(along_x_only, [PointGoalEnv() for _ in range(3)], seeds) == sum(alone) / len(seeds)
 
 
 def test_training_updates_the_networks_the_policy_acts_with():

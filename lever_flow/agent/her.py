@@ -17,6 +17,16 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (achieved, desired) -> reward [..., 1]
 NEXT_ACHIEVED = ("next", "achieved_goal")
+# what a training batch needs (the loss's inputs and the relabelled reward's); sampling gathers only these
+TRANSITION_KEYS = (
+    "observation",
+    "desired_goal",
+    "action",
+    ("next", "observation"),
+    NEXT_ACHIEVED,
+    ("next", "done"),
+    ("next", "terminated"),
+)
 
 
 def relabel(
@@ -57,6 +67,7 @@ class HindsightReplayBuffer:
         self.horizon, self.reward_fn, self.relabel_ratio = horizon, reward_fn, relabel_ratio
         self.generator = generator
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(max(1, max_transitions // horizon)))
+        self._stored: TensorDictBase | None = None  # a view [N, T] of the stored episodes' TRANSITION_KEYS
 
     def __len__(self) -> int:
         """Episodes stored."""
@@ -67,13 +78,14 @@ class HindsightReplayBuffer:
         if episodes.ndim != 2 or episodes.shape[1] != self.horizon:
             raise ValueError(f"expected episodes shaped [n, {self.horizon}], got {list(episodes.shape)}")
         self.buffer.extend(episodes)
+        # the storage is allocated once, at its full size, on the first extend: this view stays valid
+        self._stored = self.buffer.storage[: len(self)].select(*TRANSITION_KEYS, strict=False)
 
     def sample(self, batch_size: int) -> TensorDictBase:
-        if len(self) == 0:
+        if self._stored is None:
             raise RuntimeError("the replay buffer is empty")
-        episodes = self.buffer.storage[: len(self)]  # a view [N, T] of the stored episodes
-        episode_index = torch.randint(len(self), (batch_size,), generator=self.generator)
+        episode_index = torch.randint(self._stored.shape[0], (batch_size,), generator=self.generator)
         time_index = torch.randint(self.horizon, (batch_size,), generator=self.generator)
         return relabel(
-            episodes, episode_index, time_index, self.reward_fn, self.relabel_ratio, self.generator
+            self._stored, episode_index, time_index, self.reward_fn, self.relabel_ratio, self.generator
         )

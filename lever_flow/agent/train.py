@@ -8,7 +8,7 @@ import copy
 import logging
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -34,6 +34,11 @@ logging.getLogger("torchrl").setLevel(logging.WARNING)
 EnvFactory = Callable[[], gym.Env]
 TEST_SEED_OFFSET = 1_000_000  # test episodes use seeds no training episode uses
 HELD_OUT_SEED = 5_000_000  # final held-out evaluations: seeds no training or test episode uses
+
+
+def held_out_seeds(agent_seed: int, episodes: int) -> list[int]:
+    """Seeds of the held-out evaluation episodes of an agent trained with ``agent_seed``."""
+    return [HELD_OUT_SEED + agent_seed * 10_000 + i for i in range(episodes)]
 
 
 @dataclass
@@ -72,6 +77,12 @@ def reward_fn_of(env: gym.Env) -> Callable[[torch.Tensor, torch.Tensor], torch.T
     return reward
 
 
+def adam(parameters, lr: float) -> torch.optim.Adam:
+    """The optimiser of actor and critic: Adam, fused (one kernel for all parameters; on the CPU PyTorch
+    otherwise loops over them one by one)."""
+    return torch.optim.Adam(parameters, lr, fused=True)
+
+
 class Agent:
     """Networks, normalisers, loss, optimisers, replay and counters: everything training needs to resume."""
 
@@ -97,10 +108,8 @@ class Agent:
             self.loss = HERDDPGLoss(actor_module, critic_module, config)
             critic_params = self.loss.value_network_params
         self.target_updater = SoftUpdate(self.loss, eps=config.polyak)
-        self.actor_optimizer = torch.optim.Adam(
-            self.loss.actor_network_params.values(True, True), config.lr_actor
-        )
-        self.critic_optimizer = torch.optim.Adam(critic_params.values(True, True), config.lr_critic)
+        self.actor_optimizer = adam(self.loss.actor_network_params.values(True, True), config.lr_actor)
+        self.critic_optimizer = adam(critic_params.values(True, True), config.lr_critic)
         self.replay_generator = torch.Generator().manual_seed(config.seed)
         self.replay: HindsightReplayBuffer | None = None  # made by train(), which knows the env's reward
         self.saved_episodes: TensorDictBase | None = None  # a checkpoint's replay, until train() refills
@@ -268,18 +277,28 @@ def as_episodes(batch: TensorDictBase, horizon: int) -> TensorDictBase:
     return episodes.exclude("collector")
 
 
-def evaluate(policy: GoalPolicy, env: gym.Env, seeds: list[int]) -> float:
-    """Success rate of the deterministic policy over one episode per seed."""
+def evaluate(policy: GoalPolicy, envs: Sequence[gym.Env], seeds: list[int]) -> float:
+    """Success rate of the deterministic policy over one episode per seed; the envs run side by side,
+    one batched policy call per step (the policy's cost per call is most of its cost)."""
     successes = 0
     with torch.no_grad():
-        for seed in seeds:
-            obs, info = env.reset(seed=seed)
-            done = False
-            while not done:
-                action = policy(torch.as_tensor(obs["observation"]), torch.as_tensor(obs["desired_goal"]))
-                obs, _, terminated, truncated, info = env.step(action.numpy())
-                done = terminated or truncated
-            successes += bool(info["is_success"])
+        for first in range(0, len(seeds), len(envs)):
+            running = list(zip(envs, seeds[first : first + len(envs)]))
+            observations = [env.reset(seed=seed)[0] for env, seed in running]
+            while running:
+                actions = policy(
+                    torch.as_tensor(np.stack([o["observation"] for o in observations])),
+                    torch.as_tensor(np.stack([o["desired_goal"] for o in observations])),
+                ).numpy()
+                still_running, observations_left = [], []
+                for (env, seed), action in zip(running, actions):
+                    observation, _, terminated, truncated, info = env.step(action)
+                    if terminated or truncated:
+                        successes += bool(info["is_success"])
+                    else:
+                        still_running.append((env, seed))
+                        observations_left.append(observation)
+                running, observations = still_running, observations_left
     return successes / len(seeds)
 
 
@@ -299,7 +318,8 @@ def train(
     episodes and its RNG states continue)."""
     config = config or AgentConfig()
     torch.set_num_threads(config.torch_threads)
-    test_env = make_env()  # also tells the agent the env's sizes and reward
+    test_envs = [make_env() for _ in range(config.test_episodes)]
+    test_env = test_envs[0]  # also tells the agent the env's sizes and reward
     if agent is None or agent.updates == 0:  # a fresh start (or fine-tune) seeds every random stream
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
@@ -362,7 +382,7 @@ def train(
             TEST_SEED_OFFSET + config.seed * 10_000 + agent.epoch * config.test_episodes + i
             for i in range(config.test_episodes)
         ]
-        success = evaluate(agent.policy, test_env, seeds)
+        success = evaluate(agent.policy, test_envs, seeds)
         metrics = EpochMetrics(
             epoch=agent.epoch,
             success_rate=success,
@@ -385,5 +405,6 @@ def train(
 
     bar.close()
     collector.shutdown()
-    test_env.close()
+    for env in test_envs:
+        env.close()
     return result

@@ -17,18 +17,13 @@ from mlflow.types import Schema, TensorSpec
 from envs import env_class
 from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow import tracking
-from lever_flow.agent.train import HELD_OUT_SEED, Agent, EpochMetrics, train
+from lever_flow.agent.train import Agent, EpochMetrics, held_out_seeds, train
 from lever_flow.episodes import run_episode, run_episodes, summary
 from lever_flow.review import TEST_EPISODES_DIR, log_episodes
 from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
 from lever_flow.workflow.schema import TrainParams
 
 CHECKPOINT = KINDS["train"].output  # artefact path of a train stage's checkpoint
-
-
-def held_out_seeds(agent_seed: int, episodes: int) -> list[int]:
-    """Seeds of the held-out evaluation episodes (before and after fine-tuning alike)."""
-    return [HELD_OUT_SEED + agent_seed * 10_000 + i for i in range(episodes)]
 
 
 def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, float]:
