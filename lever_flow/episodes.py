@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from envs.lever_env import LeverEnv
-from envs.task import ACTION_NAMES, STATE_NAMES, handle_position
+from envs.task import ACTION_NAMES, START_KINDS, STATE_NAMES, handle_position
 
 LEVER_ANGLE = STATE_NAMES.index("lever_angle")
 GOAL_ANGLE = STATE_NAMES.index("goal_angle")
@@ -132,7 +132,8 @@ def run_episode(
         rewards=np.asarray(rewards, dtype=np.float32),
         end_effector=np.stack(end_effector).astype(np.float32),
         times=np.asarray(times),
-        options={**(options or {}), **({"seed": seed} if seed is not None else {})},
+        # the start kind too when the seed chose it: success from home and from a grasp differ most
+        options={**(options or {}), "start": env.episode.start, **({"seed": seed} if seed is not None else {})},
         threshold=env.config.success_threshold,
     )
 
@@ -143,11 +144,17 @@ def run_episodes(env: LeverEnv, policy: torch.nn.Module, seeds: list[int]) -> li
 
 
 def summary(records: list[EpisodeRecord]) -> dict[str, float]:
-    """Success rate and final-error statistics over ``records``."""
+    """Success rate and final-error statistics over ``records``, and the success rate per start kind
+    (``success_rate_home``, ``success_rate_grasp``) of the kinds among them."""
     errors = np.array([r.final_error for r in records])
-    return {
+    out = {
         "success_rate": float(np.mean([r.success for r in records])),
         "final_error_mean": float(errors.mean()),
         "final_error_median": float(np.median(errors)),
         "final_error_max": float(errors.max()),
     }
+    for kind in START_KINDS:
+        of_kind = [r.success for r in records if r.options.get("start") == kind]
+        if of_kind:
+            out[f"success_rate_{kind}"] = float(np.mean(of_kind))
+    return out

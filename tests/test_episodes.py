@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.task import PAPER_TEST_EPISODES, STATE_SIZE
+from envs.task import PAPER_TEST_EPISODES, STATE_SIZE, TaskConfig
 from lever_flow.episodes import EpisodeRecord, run_episode, summary
 from lever_flow.review import TEST_EPISODES_DIR, load_episodes, log_episodes
 
@@ -53,6 +53,21 @@ def test_records_survive_saving_and_mlflow(records, tmp_path):
         assert b.options["goal"] == PAPER_TEST_EPISODES[i]["goal"]
     artefacts = {a.path for a in mlflow.MlflowClient().list_artifacts(run.info.run_id, TEST_EPISODES_DIR)}
     assert {f"{TEST_EPISODES_DIR}/steps.csv", f"{TEST_EPISODES_DIR}/episodes.json"} <= artefacts
+
+
+def test_the_summary_scores_each_start_kind_apart():
+    env = LeverMuJoCoEnv(TaskConfig(grasp_start_probability=0.5))
+    records = [run_episode(env, ConstantPolicy([0.0, 0.0, 0.0, -1.0]), seed=seed) for seed in range(6)]
+    env.close()
+    starts = [r.options["start"] for r in records]
+    assert set(starts) == {"home", "grasp"}  # the seeds chose both kinds
+    for r in records:  # final lever angles: the first episode ends on its goal, the others 1 rad off
+        r.states[-1, 18] = r.states[-1, 19] + (0.0 if r is records[0] else 1.0)
+    got = summary(records)
+    assert got["success_rate"] == pytest.approx(1 / 6)
+    assert got[f"success_rate_{starts[0]}"] == pytest.approx(1 / starts.count(starts[0]))
+    other = "grasp" if starts[0] == "home" else "home"
+    assert got[f"success_rate_{other}"] == 0.0
 
 
 def test_a_record_round_trips_through_npz(records, tmp_path):
