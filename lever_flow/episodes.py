@@ -133,7 +133,11 @@ def run_episode(
         end_effector=np.stack(end_effector).astype(np.float32),
         times=np.asarray(times),
         # the start kind too when the seed chose it: success from home and from a grasp differ most
-        options={**(options or {}), "start": env.episode.start, **({"seed": seed} if seed is not None else {})},
+        options={
+            **(options or {}),
+            "start": env.episode.start,
+            **({"seed": seed} if seed is not None else {}),
+        },
         threshold=env.config.success_threshold,
     )
 
