@@ -13,6 +13,7 @@ Prints a table and a final JSON line.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import functools
 import json
@@ -27,7 +28,8 @@ from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.networks import Actor, Critic
-from lever_flow.agent.train import adam, evaluate, held_out_seeds, train
+from lever_flow.agent.train import adam, held_out_seeds, train
+from lever_flow.episodes import run_episodes, summary
 
 
 def bare_update_seconds(config: AgentConfig, repeats: int = 100) -> float:
@@ -111,16 +113,18 @@ def main() -> None:
         wall = time.perf_counter() - start
         args.save.mkdir(parents=True, exist_ok=True)
         result.agent.save(args.save / pretrained_file(seed, args.epochs))
-        envs = [make_env() for _ in range(10)]
-        held_out = evaluate(result.agent.policy, envs, held_out_seeds(seed, args.eval_episodes))
-        for env in envs:
-            env.close()
+        with contextlib.closing(make_env()) as env:
+            seeds = held_out_seeds(seed, args.eval_episodes)
+            held_out = summary(run_episodes(env, result.agent.state_policy(), seeds))
         history = result.history
         runs.append(
             {
                 "seed": seed,
                 "success_per_epoch": [m.success_rate for m in history],
-                "held_out_success": held_out,
+                "held_out_success": held_out["success_rate"],
+                "held_out_success_home": held_out["success_rate_home"],
+                "held_out_success_grasp": held_out["success_rate_grasp"],
+                "held_out_final_error_median": round(held_out["final_error_median"], 4),
                 "wall_s": round(wall, 1),
                 "env_steps": result.agent.env_steps,
                 "updates": result.agent.updates,
@@ -130,7 +134,7 @@ def main() -> None:
                 "critic_loss_per_epoch": [round(m.critic_loss, 5) for m in history],
             }
         )
-        print(f"seed {seed}: held-out success {held_out:.2f}, {wall:.0f} s", flush=True)
+        print(f"seed {seed}: held-out success {held_out['success_rate']:.2f}, {wall:.0f} s", flush=True)
 
     config = AgentConfig(epochs=args.epochs)
     update_s, physics_s = bare_update_seconds(config), bare_physics_seconds()
@@ -138,12 +142,15 @@ def main() -> None:
     floor = runs[0]["updates"] * update_s + (runs[0]["env_steps"] + eval_steps) * physics_s
     median_wall = float(np.median([r["wall_s"] for r in runs]))
 
-    header = f"{'seed':>4} {'held-out':>9} {'wall s':>7} {'steps/s':>8} {'updates/s':>9}"
+    header = (
+        f"{'seed':>4} {'held-out':>9} {'home':>5} {'grasp':>5} {'wall s':>7} {'steps/s':>8} {'updates/s':>9}"
+    )
     print(f"\n{header}  success per epoch (every 5th)")
     for r in runs:
         curve = " ".join(f"{s:.1f}" for s in r["success_per_epoch"][4::5])
         print(
-            f"{r['seed']:>4} {r['held_out_success']:>9.2f} {r['wall_s']:>7.0f} {r['env_steps_per_s']:>8.0f} "
+            f"{r['seed']:>4} {r['held_out_success']:>9.2f} {r['held_out_success_home']:>5.2f} "
+            f"{r['held_out_success_grasp']:>5.2f} {r['wall_s']:>7.0f} {r['env_steps_per_s']:>8.0f} "
             f"{r['updates_per_s']:>9.1f}  {curve}"
         )
     print(
@@ -151,7 +158,7 @@ def main() -> None:
         f"{physics_s * 1000:.2f} ms x {runs[0]['env_steps'] + eval_steps} steps = {floor:.0f} s; "
         f"median wall {median_wall:.0f} s = {median_wall / floor:.2f} x floor"
     )
-    summary = {
+    report = {
         "benchmark": "train_pybullet",
         "epochs": args.epochs,
         "median_held_out_success": float(np.median([r["held_out_success"] for r in runs])),
@@ -163,7 +170,7 @@ def main() -> None:
         "targets": {"median_held_out_success": 0.95, "wall_s": 600, "wall_over_floor": 1.15},
         "runs": runs,
     }
-    print(json.dumps(summary))
+    print(json.dumps(report))
 
 
 if __name__ == "__main__":
