@@ -410,13 +410,9 @@ def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(tmp_path):
 
 
 def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
-    import socket
-    import time
-    import urllib.request
+    from servers import free_port, wait_until_healthy
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     server = subprocess.Popen(
         [str(BIN / "lever-flow"), "ui", "--port", str(port)],
         cwd=tmp_path,
@@ -426,16 +422,7 @@ def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
         text=True,
     )
     try:
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as response:
-                    assert response.status == 200
-                    break
-            except OSError:
-                time.sleep(0.5)
-        else:
-            pytest.fail("the MLflow UI did not come up within 60 s")
+        wait_until_healthy(f"http://127.0.0.1:{port}", server, timeout=60)
     finally:
         server.terminate()
         server.wait(timeout=30)
