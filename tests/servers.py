@@ -6,6 +6,7 @@ import socket
 import subprocess
 import time
 import urllib.request
+from pathlib import Path
 
 import pytest
 
@@ -16,12 +17,20 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_until_healthy(url: str, process: subprocess.Popen, timeout: float = 120) -> None:
-    """Poll ``url``/health until it answers 200; fail if ``process`` exits or ``timeout`` s pass."""
+def wait_until_healthy(
+    url: str, process: subprocess.Popen, timeout: float = 120, log: Path | None = None
+) -> None:
+    """Poll ``url``/health until it answers 200; fail if ``process`` exits or ``timeout`` s pass, showing
+    the end of the server's ``log`` where it has one."""
+
+    def fail(why: str) -> None:
+        tail = "" if log is None else "; its log ends:\n" + "\n".join(log.read_text().splitlines()[-5:])
+        pytest.fail(why + tail)
+
     deadline = time.time() + timeout
     while time.time() < deadline:
         if process.poll() is not None:
-            pytest.fail(f"the server exited with code {process.returncode} before it answered")
+            fail(f"the server exited with code {process.returncode} before it answered")
         try:
             with urllib.request.urlopen(f"{url}/health", timeout=2) as response:
                 if response.status == 200:
@@ -29,4 +38,4 @@ def wait_until_healthy(url: str, process: subprocess.Popen, timeout: float = 120
         except OSError:
             pass
         time.sleep(0.5)
-    pytest.fail(f"{url} did not answer within {timeout:.0f} s")
+    fail(f"{url} did not answer within {timeout:.0f} s")

@@ -4,6 +4,7 @@ The server's backend store is a SQLite file, or ``$LEVER_FLOW_TEST_BACKEND_STORE
 ``scripts/check_postgres_server.py`` runs this file against a throwaway PostgreSQL that way.
 """
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -24,7 +25,8 @@ def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("server")
     url, artifacts = f"http://127.0.0.1:{free_port()}", root / "artifacts"
     backend = os.environ.get(BACKEND_STORE_ENV) or f"sqlite:///{root / 'mlflow.db'}"
-    log = (root / "server.log").open("w")
+    log_path = root / "server.log"
+    log = log_path.open("w")
     process = subprocess.Popen(
         [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", url.rsplit(":", 1)[1]]
         + ["--backend-store-uri", backend, "--artifacts-destination", str(artifacts), "--workers", "1"],
@@ -34,10 +36,11 @@ def server(tmp_path_factory):
         start_new_session=True,  # its own process group: the server and its uvicorn worker stop together
     )
     try:
-        wait_until_healthy(url, process)
+        wait_until_healthy(url, process, log=log_path)
         yield url, artifacts
     finally:
-        os.killpg(process.pid, signal.SIGTERM)
+        with contextlib.suppress(ProcessLookupError):  # it may have exited on its own
+            os.killpg(process.pid, signal.SIGTERM)
         process.wait(timeout=30)
         log.close()
 
