@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
+
+CollectorBackend = Literal["local", "multiprocess", "ray"]
+COLLECTOR_BACKENDS: tuple[str, ...] = CollectorBackend.__args__
 
 
 @dataclass(frozen=True)
@@ -61,3 +65,33 @@ class AgentConfig:
     def target_clip(self) -> tuple[float, float]:
         """Returns of the sparse -1/0 reward lie in [-1/(1-gamma), 0]."""
         return -1.0 / (1.0 - self.gamma), 0.0
+
+
+@dataclass(frozen=True)
+class CollectorConfig:
+    """Where a train stage's episodes are collected: ``local``, in the training process (TorchRL's
+    ``Collector``); ``multiprocess``, in ``workers`` processes (``MultiSyncCollector``); ``ray``, in
+    ``workers`` Ray actors on a local Ray instance (``RayCollector``). The episodes of a cycle are split
+    evenly over the workers."""
+
+    __pydantic_config__ = {"extra": "forbid"}
+
+    workers: int = 1
+    backend: CollectorBackend = "local"
+
+    def __post_init__(self):
+        if self.backend not in COLLECTOR_BACKENDS:
+            raise ValueError(f"backend={self.backend!r} is not one of {', '.join(COLLECTOR_BACKENDS)}")
+        if self.workers < 1:
+            raise ValueError(f"workers={self.workers} must be at least 1")
+        if self.backend == "local" and self.workers != 1:
+            raise ValueError(
+                f"workers={self.workers} needs backend multiprocess or ray (local is one process)"
+            )
+
+    def episodes_per_worker(self, episodes_per_cycle: int) -> int:
+        if episodes_per_cycle % self.workers:
+            raise ValueError(
+                f"episodes_per_cycle={episodes_per_cycle} cannot be split evenly over workers={self.workers}"
+            )
+        return episodes_per_cycle // self.workers

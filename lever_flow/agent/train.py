@@ -17,13 +17,13 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.collectors import Collector
+from torchrl.collectors import BaseCollector
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
-from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.collectors import build_collector
+from lever_flow.agent.config import AgentConfig, CollectorConfig
 from lever_flow.agent.exploration import ExploringPolicy
-from lever_flow.agent.goal_env_batch import GoalEnvBatch
 from lever_flow.agent.her import HindsightReplayBuffer, relabel
 from lever_flow.agent.loss import HERDDPGLoss, HERTD3Loss
 from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
@@ -228,24 +228,24 @@ def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
     )
 
 
-def make_collector(make_env: EnvFactory, agent: Agent) -> Collector:
-    """TorchRL's collector over one env per episode of a cycle, stepped together (``GoalEnvBatch``: the
-    policy and the collector's bookkeeping run once per step for all of them), acting with the paper's
-    exploration: the actor's action plus N(0, noise_eps), clipped, or with probability random_eps a
-    uniform random action. Each env's row of a batch is its whole episode."""
-    envs = GoalEnvBatch(make_env, agent.config.episodes_per_cycle)
+def make_collector(make_env: EnvFactory, agent: Agent, collection: CollectorConfig) -> BaseCollector:
+    """TorchRL's collector of a cycle's episodes (one env per episode, stepped together in a
+    ``GoalEnvBatch``: the policy and the collector's bookkeeping run once per step for all of them; split
+    over worker processes or Ray actors as ``collection`` says), acting with the paper's exploration: the
+    actor's action plus N(0, noise_eps), clipped, or with probability random_eps a uniform random action.
+    Each row of a batch is one whole episode."""
     exploring = TensorDictModule(
         ExploringPolicy(agent.policy, agent.config.noise_eps, agent.config.random_eps),
         in_keys=["observation", "desired_goal"],
         out_keys=["action"],
     )
-    return Collector(
-        envs,
+    return build_collector(
+        make_env,
         exploring,
-        frames_per_batch=agent.config.episodes_per_cycle * agent.horizon,
-        total_frames=-1,
-        reset_at_each_iter=True,  # every batch is whole episodes, starting at a reset
-        auto_register_policy_transforms=False,
+        agent.config.episodes_per_cycle,
+        agent.horizon,
+        collection,
+        agent.config.torch_threads,
     )
 
 
@@ -291,12 +291,14 @@ def train(
     config: AgentConfig | None = None,
     *,
     agent: Agent | None = None,
+    collection: CollectorConfig | None = None,
     on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
     progress: bool = True,
 ) -> TrainResult:
     """Train for ``config.epochs`` epochs: from scratch, from a fresh ``agent`` (fine-tuning, see
     ``Agent.fine_tune_from``), or on from a loaded checkpoint (which resumes exactly: its counters seed the
-    episodes and its RNG states continue)."""
+    episodes and its RNG states continue). ``collection`` says where episodes are collected (default: in
+    this process)."""
     config = config or AgentConfig()
     torch.set_num_threads(config.torch_threads)
     test_env = make_env()  # also tells the agent the env's sizes and reward
@@ -312,7 +314,7 @@ def train(
             agent.replay.extend(agent.saved_episodes)
             agent.saved_episodes = None
     rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
-    collector = make_collector(make_env, agent)
+    collector = make_collector(make_env, agent, collection or CollectorConfig())
     batches = iter(collector)
     torch.set_rng_state(rng)
     reward_fn = reward_fn_of(test_env)

@@ -9,11 +9,11 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from envs.hardware.robot import HardwareConfig
 from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
-from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.config import AgentConfig, CollectorConfig
 
 STAGE_KINDS = ("train", "deploy", "explain")
 
@@ -24,8 +24,16 @@ class TrainParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     backend: Literal["pybullet", "mujoco"] = "pybullet"
     agent: AgentConfig = AgentConfig()
+    collector: CollectorConfig = CollectorConfig()  # where episodes are collected: this process, or workers
     task: TaskConfig = TaskConfig()
     eval_episodes: Annotated[int, Field(ge=1)] = 100  # held-out seeded episodes scored after training
+
+    @field_validator("collector")
+    @classmethod
+    def _splits_a_cycle(cls, collector: CollectorConfig, info: ValidationInfo) -> CollectorConfig:
+        if "agent" in info.data:  # else the agent's own error is reported
+            collector.episodes_per_worker(info.data["agent"].episodes_per_cycle)
+        return collector
 
 
 class DeployParams(BaseModel):

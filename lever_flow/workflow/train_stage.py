@@ -66,7 +66,7 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             )
             agent.save(path)
 
-        result = train(make_env, config, agent=agent, on_epoch=log_epoch)
+        result = train(make_env, config, agent=agent, collection=params.collector, on_epoch=log_epoch)
         agent = result.agent
         agent.save(path)
         mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
