@@ -1,4 +1,5 @@
-"""The smoke workflow against a real ``mlflow server`` on loopback, over HTTP, artefacts proxied by it.
+"""The smoke workflow against a real ``mlflow server`` on loopback, over HTTP, artefacts proxied by it: a
+team's set-up, so its pretrain stage collects in two worker processes.
 
 The server's backend store is a SQLite file, or ``$LEVER_FLOW_TEST_BACKEND_STORE_URI`` when set:
 ``scripts/check_postgres_server.py`` runs this file against a throwaway PostgreSQL that way.
@@ -50,7 +51,8 @@ def smoke_on_server(server, tmp_path_factory):
     """One smoke workflow run through the CLI against the server; returns its run id and the client."""
     url, artifacts = server
     cwd = tmp_path_factory.mktemp("client")
-    result = lever_flow(cwd, "run", str(SMOKE), "--tracking-uri", url)
+    workers = "pretrain.collector={workers: 2, backend: multiprocess}"
+    result = lever_flow(cwd, "run", str(SMOKE), "-S", workers, "--tracking-uri", url)
     assert result.returncode == 0, result.stderr[-2000:]
     run_id = result.stdout.strip().splitlines()[-1].split()[-1]
     c = MlflowClient(tracking_uri=url)
@@ -76,6 +78,11 @@ def test_the_runs_finish_on_the_server_with_their_metrics(smoke_on_server):
     ]:
         assert metric in stages[stage].data.metrics, (stage, metric)
     assert [m.step for m in c.get_metric_history(stages["pretrain"].info.run_id, "train/success_rate")] == [1]
+    params = stages["pretrain"].data.params
+    assert (params["pretrain.collector.backend"], params["pretrain.collector.workers"]) == (
+        "multiprocess",
+        "2",
+    )
 
 
 def test_artefacts_are_uploaded_through_the_server_into_its_directory(smoke_on_server, tmp_path):
