@@ -85,7 +85,7 @@ def main() -> int:
         uri = f"postgresql+psycopg2://postgres@127.0.0.1:{port}/{DATABASE}"
         say(f"{TEST}: mlflow server --backend-store-uri {uri}, the smoke workflow over HTTP")
         tests = subprocess.run(
-            [sys.executable, "-m", "pytest", TEST, "-vv", "-p", "no:cacheprovider"],
+            [sys.executable, "-m", "pytest", TEST, "-vv", "-p", "no:cacheprovider", "-p", "no:warnings"],
             cwd=ROOT,
             env={**os.environ, BACKEND_STORE_ENV: uri},
         )
