@@ -16,8 +16,14 @@ from lever_flow.agent.train import as_episodes, make_agent, make_collector, trai
 
 EPISODES, HORIZON = 4, PointGoalEnv.horizon
 # no exploration: the workers' actions must then be exactly what the policy computes
-GREEDY = AgentConfig(hidden_sizes=(16,), episodes_per_cycle=EPISODES, episodes_per_epoch=EPISODES)
-GREEDY = dataclasses.replace(GREEDY, noise_eps=0.0, random_eps=0.0, torch_threads=1)
+GREEDY = AgentConfig(
+    hidden_sizes=(16,),
+    episodes_per_cycle=EPISODES,
+    episodes_per_epoch=EPISODES,
+    noise_eps=0.0,
+    random_eps=0.0,
+    torch_threads=1,
+)
 
 
 @pytest.mark.parametrize(

@@ -287,6 +287,12 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             [],
             ":6: stages.a.params.agent.lr_actor: Input should be a valid number",
         ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n"
+            "      collector: {workers: 3, backend: ray}\n",
+            [],
+            ":6: stages.a.params.collector: episodes_per_cycle=2 cannot be split evenly over workers=3",
+        ),
         ("name: x\nstages:\n  a: {kind: train, needs: [b]}\n  b: {kind: train, needs: [a]}\n", [], "cycle"),
         ("name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n", [], "needs unknown stage 'ghost'"),
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
