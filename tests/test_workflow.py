@@ -287,6 +287,12 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             [],
             ":6: stages.a.params.agent.lr_actor: Input should be a valid number",
         ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n"
+            "      collector: {workers: 3, backend: ray}\n",
+            [],
+            ":6: stages.a.params.collector: episodes_per_cycle=2 cannot be split evenly over workers=3",
+        ),
         ("name: x\nstages:\n  a: {kind: train, needs: [b]}\n  b: {kind: train, needs: [a]}\n", [], "cycle"),
         ("name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n", [], "needs unknown stage 'ghost'"),
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
@@ -410,13 +416,9 @@ def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(tmp_path):
 
 
 def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
-    import socket
-    import time
-    import urllib.request
+    from servers import free_port, wait_until_healthy
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     server = subprocess.Popen(
         [str(BIN / "lever-flow"), "ui", "--port", str(port)],
         cwd=tmp_path,
@@ -426,16 +428,7 @@ def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
         text=True,
     )
     try:
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as response:
-                    assert response.status == 200
-                    break
-            except OSError:
-                time.sleep(0.5)
-        else:
-            pytest.fail("the MLflow UI did not come up within 60 s")
+        wait_until_healthy(f"http://127.0.0.1:{port}", server, timeout=60)
     finally:
         server.terminate()
         server.wait(timeout=30)
