@@ -178,6 +178,72 @@ def run(
     typer.echo(f"workflow run {run_id}")
 
 
+class Executor(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+@app.command()
+def sweep(
+    file: Annotated[str, typer.Argument(help="Workflow YAML, e.g. workflows/smoke.yaml.")],
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds 0..N-1 of every grid point.")] = 1,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", "-S", help="A parameter's values: STAGE.key.path=v1,v2 (one value: all runs)."),
+    ] = None,
+    executor: Annotated[
+        Executor, typer.Option(help="Run serially here, or each run as a Ray task.")
+    ] = Executor.local,
+    ray_address: Annotated[
+        str | None, typer.Option(help="A Ray cluster to use [default: start a local Ray on this machine].")
+    ] = None,
+    cpus_per_run: Annotated[
+        int | None,
+        typer.Option(
+            min=1, help="CPUs (and torch threads) of each run [default: 1 on Ray; local: the file's]."
+        ),
+    ] = None,
+    tracking_uri: Annotated[
+        str | None,
+        typer.Option(help="MLflow tracking URI [default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db]."),
+    ] = None,
+) -> None:
+    """Run a workflow over a grid of parameter values and seeds; prints mean ± std of the headline metrics
+    per grid point, and the sweep's MLflow run id."""
+    from lever_flow.sweep import format_table, run_sweep
+    from lever_flow.workflow.loader import WorkflowError
+
+    if ray_address is not None and executor is not Executor.ray:
+        _fail("--ray-address needs --executor ray")
+    try:
+        result = run_sweep(
+            file,
+            tuple(set_ or ()),
+            seeds=seeds,
+            executor=executor.value,
+            ray_address=ray_address,
+            cpus_per_run=cpus_per_run,
+            tracking_uri=tracking_uri,
+            echo=typer.echo,
+        )
+    except WorkflowError as error:
+        _fail(str(error))
+    except KeyboardInterrupt:
+        typer.echo("error: interrupted; the sweep's runs are marked KILLED", err=True)
+        raise typer.Exit(130) from None
+    typer.echo(format_table(result.summary))
+    typer.echo(f"sweep run {result.run_id}")
+    if result.failed:
+        first = result.failed[0]
+        more = f" (and {len(result.failed) - 1} more)" if len(result.failed) > 1 else ""
+        typer.echo(
+            f"error: {len(result.failed)} of {len(result.outcomes)} runs failed: {first.variant.label} "
+            f"seed {first.variant.seed}: {first.error}{more}",
+            err=True,
+        )
+        raise typer.Exit(1)
+
+
 @app.command()
 def stage(
     name: Annotated[str, typer.Argument(help="The stage to run, e.g. explain.")],
@@ -317,6 +383,8 @@ def runs(
     import mlflow
 
     from lever_flow import tracking
+    from lever_flow.sweep import SEED_TAG, SWEEP_RUN_TAG, VARIANT_TAG
+    from lever_flow.workflow.engine import stage_results
 
     tracking.configure(tracking_uri)
     experiments = [e.experiment_id for e in mlflow.search_experiments()]
@@ -332,18 +400,17 @@ def runs(
     )
     for parent in parents:
         when = datetime.datetime.fromtimestamp(parent.info.start_time / 1000).strftime("%Y-%m-%d %H:%M")
+        tags = parent.data.tags
+        swept = (
+            f"  sweep {tags[SWEEP_RUN_TAG][:8]}: {tags[VARIANT_TAG]} seed {tags[SEED_TAG]}"
+            if SWEEP_RUN_TAG in tags
+            else ""
+        )
         typer.echo(
-            f"{parent.info.run_id}  {parent.data.tags.get(tracking.tag('workflow'))}  "
-            f"{parent.info.status}  {when}"
+            f"{parent.info.run_id}  {tags.get(tracking.tag('workflow'))}  {parent.info.status}  {when}{swept}"
         )
-        children = mlflow.search_runs(
-            [parent.info.experiment_id],
-            filter_string=f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'",
-            output_format="list",
-        )
-        for child in sorted(children, key=lambda run: run.info.start_time):
+        for child, metrics in stage_results(parent.info.run_id):
             source = child.data.tags.get(tracking.tag("cached_from"))
-            metrics = child.data.metrics if source is None else mlflow.get_run(source).data.metrics
             headline = "  ".join(f"{k} {metrics[k]:.3g}" for k in tracking.HEADLINE_METRICS if k in metrics)
             state = "CACHED" if source else child.info.status
             typer.echo(

@@ -18,6 +18,7 @@ from lever_flow.workflow.kinds import KINDS, StageRunner, Upstream
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError
 
 WORKFLOW_ARTEFACT = "workflow.yaml"  # the resolved workflow, logged on the workflow run
+ERROR_TAG = tracking.tag("error")  # why a workflow run failed, in one line
 
 
 @dataclass
@@ -118,12 +119,15 @@ def run_workflow(
     tracking_uri: str | None = None,
     resume_run_id: str | None = None,
     only: str | None = None,
+    tags: dict[str, str] | None = None,
     echo: Callable[[str], None] = print,
 ) -> str:
     """Run the stages of a workflow; returns the workflow run's id.
 
     ``resume_run_id`` continues that workflow run: stages it finished are kept, the rest run. With
     ``only``, just that stage runs (again) inside the given workflow run, on its upstream stages' results.
+    ``tags`` go on a new workflow run (a sweep's, for instance). A run that fails records its error in the
+    tag ``lever_flow.error``.
     """
     workflow = loaded.workflow
     for name in (*force, *([only] if only else [])):
@@ -164,6 +168,7 @@ def run_workflow(
                 tracking.tag("file"): str(loaded.path),
                 "mlflow.source.git.commit": code,
                 "mlflow.source.name": "lever-flow run",
+                **(tags or {}),
             },
         )
     try:
@@ -212,12 +217,37 @@ def run_workflow(
                 echo(f"{name}: done " + " ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
         mlflow.end_run()
     except KeyboardInterrupt:
+        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, "interrupted")
         _end_all(RunStatus.to_string(RunStatus.KILLED))
         raise
-    except BaseException:
+    except BaseException as error:
+        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, error_line(error))
         _end_all(RunStatus.to_string(RunStatus.FAILED))
         raise
     return parent.info.run_id
+
+
+def error_line(error: BaseException) -> str:
+    """An error in one line: a ``WorkflowError``'s message as it is, anything else with its type."""
+    text = next(iter(str(error).strip().splitlines()), "")
+    if isinstance(error, WorkflowError):
+        return text
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def stage_results(run_id: str) -> list[tuple[mlflow.entities.Run, dict[str, float]]]:
+    """The stage runs of workflow run ``run_id`` in the order they started, each with its metrics (a cached
+    stage's are those of the run it reused)."""
+    children = mlflow.search_runs(
+        [mlflow.get_run(run_id).info.experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{run_id}'",
+        output_format="list",
+    )
+    results = []
+    for child in sorted(children, key=lambda run: run.info.start_time):
+        source = child.data.tags.get(tracking.tag("cached_from"))
+        results.append((child, child.data.metrics if source is None else mlflow.get_run(source).data.metrics))
+    return results
 
 
 def workflow_of_run(run_id: str, overrides: tuple[str, ...] = (), tracking_uri: str | None = None):
