@@ -227,10 +227,9 @@ def run_ray(
     threads: int,
     address: str | None,
     echo: Callable[[str], None],
-    on_interrupt: Callable[[], None],
 ):
     """Each job a Ray task with ``threads`` CPUs, on a local Ray started here (all this machine's CPUs) or
-    the cluster at ``address``. Ctrl-C cancels the tasks, then ``on_interrupt`` (which ends their runs)."""
+    the cluster at ``address``. Ctrl-C cancels the tasks (the caller then ends the runs they left)."""
     import ray
 
     ours = not ray.is_initialized()
@@ -260,8 +259,7 @@ def run_ray(
     except KeyboardInterrupt:
         for ref in refs:
             ray.cancel(ref, force=True)
-        ray.wait(list(refs), num_returns=len(refs), timeout=10)  # let the cancelled workers go
-        on_interrupt()
+        ray.wait(list(refs), num_returns=len(refs), timeout=10)  # until the cancelled workers are gone
         raise
     finally:
         if ours:
@@ -373,9 +371,7 @@ def run_sweep(
         if executor == "local":
             done = run_local(jobs, uri, threads, echo)
         else:
-            done = run_ray(
-                jobs, uri, threads, ray_address, echo, lambda: _end_running(sweep_id, KILLED, "interrupted")
-            )
+            done = run_ray(jobs, uri, threads, ray_address, echo)
         for outcome in done:
             outcomes[outcome.variant] = outcome
             echo(f"{_name(outcome.variant)}: {_said(outcome)}")

@@ -263,5 +263,17 @@ def test_ctrl_c_stops_the_ray_tasks_and_leaves_no_run_running(tmp_path):
     runs = runs_of(tmp_path)
     assert {r.info.status for r in runs} == {"KILLED"}  # the sweep run, its workflow runs and their stages
     assert len(runs) == 5
-    with pytest.raises(ProcessLookupError):  # Ray's processes went with it
-        os.killpg(sweep.pid, 0)
+    time.sleep(2)
+    assert not session_processes(sweep.pid)  # the Ray it started (GCS, raylet, workers) went with it
+
+
+def session_processes(session: int) -> list[int]:
+    """Processes still alive in the session ``session`` (the sweep started one: what it started is in it)."""
+    alive = []
+    for pid in (int(p) for p in os.listdir("/proc") if p.isdigit()):
+        try:
+            if os.getsid(pid) == session:
+                alive.append(pid)
+        except ProcessLookupError:
+            pass
+    return alive
