@@ -384,7 +384,7 @@ def runs(
 
     from lever_flow import tracking
     from lever_flow.sweep import SEED_TAG, SWEEP_RUN_TAG, VARIANT_TAG
-    from lever_flow.workflow.engine import stage_results
+    from lever_flow.workflow.engine import ERROR_TAG, stage_results
 
     tracking.configure(tracking_uri)
     experiments = [e.experiment_id for e in mlflow.search_experiments()]
@@ -409,6 +409,8 @@ def runs(
         typer.echo(
             f"{parent.info.run_id}  {tags.get(tracking.tag('workflow'))}  {parent.info.status}  {when}{swept}"
         )
+        if ERROR_TAG in tags:
+            typer.echo(f"    error: {tags[ERROR_TAG]}")
         for child, metrics in stage_results(parent.info.run_id):
             source = child.data.tags.get(tracking.tag("cached_from"))
             headline = "  ".join(f"{k} {metrics[k]:.3g}" for k in tracking.HEADLINE_METRICS if k in metrics)

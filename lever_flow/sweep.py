@@ -3,13 +3,14 @@ under one MLflow sweep run and summarised as mean ± std over seeds; run seriall
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import itertools
 import json
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -221,19 +222,16 @@ def run_local(jobs: list[Job], tracking_uri: str, threads: int | None, echo: Cal
         yield run_job(job, tracking_uri, threads, echo=lambda line: echo(f"    {line}"))
 
 
-def run_ray(
-    jobs: list[Job],
-    tracking_uri: str,
-    threads: int,
-    address: str | None,
-    echo: Callable[[str], None],
-):
-    """Each job a Ray task with ``threads`` CPUs, on a local Ray started here (all this machine's CPUs) or
-    the cluster at ``address``. Ctrl-C cancels the tasks (the caller then ends the runs they left)."""
+@contextlib.contextmanager
+def ray_session(address: str | None) -> Iterator[None]:
+    """Connect to the Ray cluster at ``address``, or start a local Ray with all this machine's CPUs, and
+    shut it down after (a Ray already initialised in this process is used as it is)."""
     import ray
 
-    ours = not ray.is_initialized()
-    if ours:
+    if ray.is_initialized():
+        yield
+        return
+    try:
         ray.init(
             address=address,
             num_cpus=os.cpu_count() if address is None else None,
@@ -241,6 +239,19 @@ def run_ray(
             log_to_driver=False,  # the tasks' stage lines stay in Ray's logs; results are reported here
             logging_level="WARNING",
         )
+    except Exception as error:  # an unreachable or incompatible cluster
+        raise WorkflowError(f"Ray at {address or 'a local start'}: {error_line(error)}") from None
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+def run_ray(jobs: list[Job], tracking_uri: str, threads: int, echo: Callable[[str], None]):
+    """Each job a Ray task with ``threads`` CPUs (inside ``ray_session``). Ctrl-C cancels the tasks (the
+    caller then ends the runs they left)."""
+    import ray
+
     task = ray.remote(num_cpus=threads, max_retries=0)(_ray_job)
     refs = {}
     try:
@@ -261,9 +272,6 @@ def run_ray(
             ray.cancel(ref, force=True)
         ray.wait(list(refs), num_returns=len(refs), timeout=10)  # until the cancelled workers are gone
         raise
-    finally:
-        if ours:
-            ray.shutdown()
 
 
 def _name(variant: Variant) -> str:
@@ -329,6 +337,21 @@ def run_sweep(
     grid = parse_grid(sets)
     variants = expand(grid, seeds)
     loaded = load_variants(file, variants, threads)
+    with ray_session(ray_address) if executor == "ray" else contextlib.nullcontext():
+        return _sweep(file, grid, seeds, variants, loaded, executor, threads, tracking_uri, echo)
+
+
+def _sweep(
+    file: str | Path,
+    grid: list[tuple[str, list[str]]],
+    seeds: int,
+    variants: list[Variant],
+    loaded: list[LoadedWorkflow],
+    executor: str,
+    threads: int | None,
+    tracking_uri: str | None,
+    echo: Callable[[str], None],
+) -> SweepResult:
     uri = absolute_uri(tracking.configure(tracking_uri))
     tracking.configure(uri)
     name = loaded[0].workflow.name
@@ -371,7 +394,7 @@ def run_sweep(
         if executor == "local":
             done = run_local(jobs, uri, threads, echo)
         else:
-            done = run_ray(jobs, uri, threads, ray_address, echo)
+            done = run_ray(jobs, uri, threads, echo)
         for outcome in done:
             outcomes[outcome.variant] = outcome
             echo(f"{_name(outcome.variant)}: {_said(outcome)}")

@@ -148,6 +148,7 @@ def test_a_sweep_groups_its_runs_under_one_sweep_run(swept):
     assert result.stdout.count("pretrain: running") == 2 and result.stdout.count("pretrain: cached") == 2
     listing = lever_flow(cwd, "runs")
     assert f"sweep {sweep_id[:8]}: deploy.emulate=false seed 1" in listing.stdout
+    assert "    error: deploy: servo bus (U2D2): no serial port /dev/ttyNOTHERE" in listing.stdout
 
 
 def test_a_failing_variant_is_failed_with_its_error_while_the_others_finish(swept):
