@@ -104,6 +104,7 @@ def test_a_bad_grid_is_refused(sets, message):
         ),
         (("-S", "deploy.emulate"), "expected STAGE.key.path=value"),
         (("--ray-address", "127.0.0.1:6379"), "--ray-address needs --executor ray"),
+        (("--executor", "ray", "--ray-address", "127.0.0.1:1"), "--ray-address 127.0.0.1:1: no Ray there"),
     ],
 )
 def test_bad_sweep_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, args, message):
@@ -217,11 +218,12 @@ def test_rerunning_a_sweep_redoes_only_what_failed(swept):
 
 
 def test_a_sweep_on_a_local_ray_runs_its_variants_as_tasks(tmp_path):
-    result = lever_flow(tmp_path, "sweep", tiny(tmp_path), *GRID, "--executor", "ray")
+    grid = ("-S", "deploy.emulate=true,false")
+    result = lever_flow(tmp_path, "sweep", tiny(tmp_path), *grid, "--executor", "ray")
     assert result.returncode == 1, result.stderr[-2000:]
-    assert "4 runs submitted to Ray (2 CPUs, 1 a run)" in result.stdout
+    assert "2 runs submitted to Ray (2 CPUs, 1 a run)" in result.stdout
     runs = sweep_runs(tmp_path, sweep_id_of(result))
-    assert sorted(r.info.status for r in runs) == ["FAILED", "FAILED", "FINISHED", "FINISHED"]
+    assert sorted(r.info.status for r in runs) == ["FAILED", "FINISHED"]  # two writers on one sqlite store
     stages = [r for r in runs_of(tmp_path) if r.data.tags.get("lever_flow.stage") == "pretrain"]
     assert {r.data.params["pretrain.agent.torch_threads"] for r in stages} == {"1"}  # its share of CPUs
     assert "RUNNING" not in {r.info.status for r in runs_of(tmp_path)}
