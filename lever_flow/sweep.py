@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import io
 import itertools
 import json
@@ -169,8 +170,6 @@ def load_variants(file: str | Path, variants: list[Variant], threads: int | None
 
 def variant_key(loaded: LoadedWorkflow, code: str) -> str:
     """What a run of a sweep depends on: its resolved workflow and the code."""
-    import hashlib
-
     blob = json.dumps({"workflow": loaded.document, "code": code}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
