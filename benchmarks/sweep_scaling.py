@@ -7,7 +7,9 @@ run on this machine) swept over ``--runs`` seeds, each run on one CPU (one torch
 local executor (one run after another, in this process, its imports done beforehand), then as Ray tasks
 on a local Ray of ``--cpus`` CPUs, each in a fresh MLflow store (sqlite) so that nothing is cached.
 Ray's per-run overhead: the CPU time the Ray sweep spent outside the runs' own ``run_workflow`` (worker
-start, imports, scheduling, idle CPUs at the end), per run; Ray's start is reported apart.
+start, imports, scheduling, idle CPUs at the end), per run; Ray's start is reported apart. On a shared
+machine other jobs take cores: the CPU time the runs' processes got, over their wall time, says how many
+CPUs the runs really had, serially and on Ray, and the speed-up per CPU they got.
 Target (issue #9): speed-up >= 0.8 x ideal (ideal = min(cpus, runs)). Prints a table and a final JSON line.
 """
 
@@ -52,7 +54,7 @@ def sweep_in(workdir: Path, runs: int, executor: str):
     failed = [o.error for o in result.outcomes if o.status != "FINISHED"]
     if failed:
         raise SystemExit(f"{executor}: {len(failed)} runs failed: {failed[0]}")
-    return wall, [o.seconds for o in result.outcomes]
+    return wall, [o.seconds for o in result.outcomes], sum(o.cpu_seconds for o in result.outcomes)
 
 
 def main() -> None:
@@ -68,12 +70,12 @@ def main() -> None:
         (root / "workflow.yaml").write_text(WORKFLOW.format(epochs=args.epochs))
         import lever_flow.workflow.train_stage  # noqa: F401  (a long-lived process has its imports done)
 
-        serial_wall, serial_runs = sweep_in(root / "serial", args.runs, "local")
+        serial_wall, serial_runs, serial_cpu = sweep_in(root / "serial", args.runs, "local")
         start = time.perf_counter()
         ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
         ray_start = time.perf_counter() - start
         try:
-            ray_wall, ray_runs = sweep_in(root / "ray", args.runs, "ray")
+            ray_wall, ray_runs, ray_cpu = sweep_in(root / "ray", args.runs, "ray")
         finally:
             ray.shutdown()
             os.chdir(home)
@@ -94,6 +96,12 @@ def main() -> None:
         f"without Ray's start {serial_wall / ray_wall:.2f}"
     )
     print(f"Ray's overhead per run: {overhead:.1f} CPU-s ({overhead / mean_run:.0%} of a run)")
+    # on a shared machine other jobs take cores: what the runs got says how much of the ideal was there
+    got_serial, got_ray = serial_cpu / sum(serial_runs), ray_cpu / sum(ray_runs) * ideal
+    print(
+        f"CPUs the runs got: serial {got_serial:.2f} of 1, Ray {got_ray:.2f} of {ideal} "
+        f"(Ray's speed-up per CPU got: {serial_wall / (ray_start + ray_wall) / got_ray * got_serial:.2f})"
+    )
     # on a cluster already up, many runs: each CPU spends a run's time plus Ray's overhead per run
     print(
         f"extrapolated to a running cluster: {mean_run / (mean_run + overhead):.2f} of ideal per CPU "
@@ -114,6 +122,8 @@ def main() -> None:
                 "speedup": round(speedup, 3),
                 "speedup_per_cpu": round(speedup / ideal, 3),
                 "ray_overhead_per_run_s": round(overhead, 2),
+                "cpus_got_serial": round(got_serial, 2),
+                "cpus_got_ray": round(got_ray, 2),
                 "load_before": round(load_before[0], 2),
                 "load_after": round(load_after[0], 2),
             }

@@ -56,6 +56,7 @@ class Outcome:
     error: str | None = None
     reused: bool = False  # a finished run of an earlier sweep with the same resolved workflow and code
     seconds: float = 0.0  # inside run_workflow, where it ran
+    cpu_seconds: float = 0.0  # CPU time of that process meanwhile (its subprocesses not counted)
 
 
 @dataclass
@@ -192,9 +193,10 @@ def run_job(job: Job, tracking_uri: str, threads: int | None, echo: Callable[[st
         import torch
 
         torch.set_num_threads(threads)  # what the stages do outside the agent's own thread setting
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     try:
         run_id = run_workflow(job.loaded, tracking_uri=tracking_uri, tags=job.tags, echo=echo)
+        outcome = Outcome(job.variant, FINISHED, run_id)
     except Exception as error:
         failed = mlflow.search_runs(
             search_all_experiments=True,
@@ -203,9 +205,9 @@ def run_job(job: Job, tracking_uri: str, threads: int | None, echo: Callable[[st
             ),
             output_format="list",
         )
-        run_id = failed[0].info.run_id if failed else None
-        return Outcome(job.variant, FAILED, run_id, error_line(error), seconds=time.perf_counter() - start)
-    return Outcome(job.variant, FINISHED, run_id, seconds=time.perf_counter() - start)
+        outcome = Outcome(job.variant, FAILED, failed[0].info.run_id if failed else None, error_line(error))
+    outcome.seconds, outcome.cpu_seconds = time.perf_counter() - start, time.process_time() - cpu
+    return outcome
 
 
 def _ray_job(cwd: str, job: Job, tracking_uri: str, threads: int) -> Outcome:
