@@ -134,6 +134,13 @@ def train(
     typer.echo(f"final test success {result.success_rate:.2f}; checkpoint {checkpoint}")
 
 
+# the --tracking-uri of the commands that start runs
+DefaultTrackingUri = Annotated[
+    str | None,
+    typer.Option(help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)."),
+]
+
+
 def _fail(message: str) -> None:
     """Bad input: one line on stderr, exit code 2, no traceback."""
     typer.echo(f"error: {message}", err=True)
@@ -153,10 +160,7 @@ def run(
     resume: Annotated[
         str | None, typer.Option(help="Continue workflow run RUN_ID from its first unfinished stage.")
     ] = None,
-    tracking_uri: Annotated[
-        str | None,
-        typer.Option(help="MLflow tracking URI [default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db]."),
-    ] = None,
+    tracking_uri: DefaultTrackingUri = None,
 ) -> None:
     """Run a workflow; prints the workflow's MLflow run id."""
     from lever_flow.workflow.engine import run_workflow
@@ -195,18 +199,15 @@ def sweep(
         Executor, typer.Option(help="Run serially here, or each run as a Ray task.")
     ] = Executor.local,
     ray_address: Annotated[
-        str | None, typer.Option(help="A Ray cluster to use [default: start a local Ray on this machine].")
+        str | None, typer.Option(help="A Ray cluster to use (default: start a local Ray on this machine).")
     ] = None,
     cpus_per_run: Annotated[
         int | None,
         typer.Option(
-            min=1, help="CPUs (and torch threads) of each run [default: 1 on Ray; local: the file's]."
+            min=1, help="CPUs (and torch threads) of each run (default: 1 on Ray; local: the file's)."
         ),
     ] = None,
-    tracking_uri: Annotated[
-        str | None,
-        typer.Option(help="MLflow tracking URI [default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db]."),
-    ] = None,
+    tracking_uri: DefaultTrackingUri = None,
 ) -> None:
     """Run a workflow over a grid of parameter values and seeds; prints mean ± std of the headline metrics
     per grid point, and the sweep's MLflow run id."""
