@@ -15,32 +15,36 @@ from test_workflow import client, lever_flow, runs_of
 from lever_flow.sweep import NO_GRID, Variant, expand, parse_grid, split_values
 from lever_flow.workflow.loader import WorkflowError
 
-# pretrain in a few seconds, then one short episode on the emulator (or on a serial port that is not there)
-TINY = textwrap.dedent(
-    """
-    name: tiny
-    stages:
-      pretrain:
-        kind: train
-        params:
-          agent: {epochs: 1, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
-          eval_episodes: 2
-          task: {horizon: 10}
-      deploy:
-        kind: deploy
-        needs: [pretrain]
-        params:
-          episodes: [{start: home, lever_angle: 0.5, goal: -0.3}]
-          task: {horizon: 5}
-          hardware: {dynamixel_port: /dev/ttyNOTHERE}
-    """
+# pretrain in a few seconds
+PRETRAIN = """\
+name: tiny
+stages:
+  pretrain:
+    kind: train
+    params:
+      agent: {epochs: 1, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
+      eval_episodes: 2
+      task: {horizon: 10}
+"""
+# ...then one short episode on the emulator (or on a serial port that is not there)
+TINY = (
+    PRETRAIN
+    + """\
+  deploy:
+    kind: deploy
+    needs: [pretrain]
+    params:
+      episodes: [{start: home, lever_angle: 0.5, goal: -0.3}]
+      task: {horizon: 5}
+      hardware: {dynamixel_port: /dev/ttyNOTHERE}
+"""
 )
 GRID = ("--seeds", "2", "-S", "deploy.emulate=true,false")
 
 
-def tiny(cwd):
+def tiny(cwd, text: str = TINY):
     path = cwd / "tiny.yaml"
-    path.write_text(TINY)
+    path.write_text(text)
     return str(path)
 
 
@@ -218,12 +222,18 @@ def test_rerunning_a_sweep_redoes_only_what_failed(swept):
 
 
 def test_a_sweep_on_a_local_ray_runs_its_variants_as_tasks(tmp_path):
-    grid = ("-S", "deploy.emulate=true,false")
-    result = lever_flow(tmp_path, "sweep", tiny(tmp_path), *grid, "--executor", "ray")
+    # no test episodes: the train stage's evaluation divides by zero (a value the schema lets through)
+    grid = ("-S", "pretrain.agent.test_episodes=1,0")
+    result = lever_flow(tmp_path, "sweep", tiny(tmp_path, PRETRAIN), *grid, "--executor", "ray")
     assert result.returncode == 1, result.stderr[-2000:]
     assert "2 runs submitted to Ray (2 CPUs, 1 a run)" in result.stdout
-    runs = sweep_runs(tmp_path, sweep_id_of(result))
-    assert sorted(r.info.status for r in runs) == ["FAILED", "FINISHED"]  # two writers on one sqlite store
+    assert error_lines(result) == [
+        "error: 1 of 2 runs failed: pretrain.agent.test_episodes=0 seed 0: "
+        "ZeroDivisionError: division by zero"
+    ]
+    runs = {r.data.tags["lever_flow.variant"]: r for r in sweep_runs(tmp_path, sweep_id_of(result))}
+    assert runs["pretrain.agent.test_episodes=1"].info.status == "FINISHED"  # two writers, one sqlite store
+    assert runs["pretrain.agent.test_episodes=0"].info.status == "FAILED"
     stages = [r for r in runs_of(tmp_path) if r.data.tags.get("lever_flow.stage") == "pretrain"]
     assert {r.data.params["pretrain.agent.torch_threads"] for r in stages} == {"1"}  # its share of CPUs
     assert "RUNNING" not in {r.info.status for r in runs_of(tmp_path)}
@@ -242,7 +252,16 @@ CTRL_C = textwrap.dedent(
 
 def test_ctrl_c_stops_the_ray_tasks_and_leaves_no_run_running(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
-    args = ["sweep", tiny(tmp_path), "--seeds", "2", "--executor", "ray", "-S", "pretrain.agent.epochs=50"]
+    args = [
+        "sweep",
+        tiny(tmp_path, PRETRAIN),
+        "--seeds",
+        "2",
+        "--executor",
+        "ray",
+        "-S",
+        "pretrain.agent.epochs=50",
+    ]
     sweep = subprocess.Popen(
         [sys.executable, "-c", CTRL_C, *args], cwd=tmp_path, env=env, text=True, start_new_session=True,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
