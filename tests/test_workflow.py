@@ -288,6 +288,11 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             ":6: stages.a.params.agent.lr_actor: Input should be a valid number",
         ),
         (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {test_episodes: 0}\n",
+            [],
+            ":6: stages.a.params.agent: test_episodes=0 must be positive",
+        ),
+        (
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n"
             "      collector: {workers: 3, backend: ray}\n",
             [],

@@ -44,14 +44,18 @@ class AgentConfig:
     def __post_init__(self):
         if self.algorithm not in ("ddpg", "td3"):
             raise ValueError(f"algorithm={self.algorithm!r} is not one of ddpg, td3")
+        positive = (
+            *("lr_actor", "lr_critic", "batch_size", "epochs", "episodes_per_epoch", "episodes_per_cycle"),
+            *("updates_per_cycle", "test_episodes", "buffer_size", "torch_threads"),
+        )
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
         if self.episodes_per_epoch % self.episodes_per_cycle:
             raise ValueError(
                 f"episodes_per_epoch={self.episodes_per_epoch} is not a multiple of "
                 f"episodes_per_cycle={self.episodes_per_cycle}"
             )
-        for name in ("lr_actor", "lr_critic", "batch_size", "epochs", "episodes_per_cycle", "buffer_size"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be positive")
 
     @property
     def relabel_ratio(self) -> float:
