@@ -247,6 +247,26 @@ def test_an_emulator_that_cannot_start_says_why():
         EmulatorProcess(CONFIG, faults=("boom",))
 
 
+def test_a_lost_ping_answer_is_asked_again(monkeypatch):
+    with EmulatorProcess(CONFIG) as emulator:
+        c = emulator.config
+        bus = DynamixelBus(c.dynamixel_port, c.dynamixel_baud, c.servo_ids, xm430.SERVO_NAMES)
+        try:
+            real, lost = bus._packets.ping, []
+
+            def loses_the_first_answer(port, servo_id):
+                if not lost:
+                    lost.append(servo_id)
+                    return 0, sdk.COMM_RX_TIMEOUT, 0
+                return real(port, servo_id)
+
+            monkeypatch.setattr(bus._packets, "ping", loses_the_first_answer)
+            bus.ping_all()
+            assert lost == [c.servo_ids[0]]
+        finally:
+            bus.close()
+
+
 def test_a_lost_status_packet_is_asked_again_not_taken_for_a_silent_servo(monkeypatch):
     with EmulatorProcess(CONFIG) as emulator:
         c = emulator.config

@@ -15,9 +15,10 @@ import serial
 from envs.hardware import xm430
 from envs.hardware.errors import HardwareError, port_problem
 
-# A lost or late status packet happens on any bus (and on a loaded emulator): a sync read is tried this many
-# times before a servo counts as silent; at the SDK's 34 ms timeout that is ~0.1 s, two control periods.
-SYNC_READ_ATTEMPTS = 3
+# A lost or late status packet happens on any bus (and on an emulator sharing busy CPUs): a ping or a sync
+# read is tried this many times before a servo counts as silent; at the SDK's 34 ms timeout that is ~0.1 s,
+# two control periods.
+STATUS_ATTEMPTS = 3
 
 
 class DynamixelBus:
@@ -64,7 +65,11 @@ class DynamixelBus:
     def ping_all(self) -> None:
         """Every servo answers and is an XM430-W350."""
         for servo_id in self.ids:
-            model, result, error = self._packets.ping(self._port, servo_id)
+            for _ in range(STATUS_ATTEMPTS):
+                model, result, error = self._packets.ping(self._port, servo_id)
+                if result == sdk.COMM_SUCCESS:
+                    break
+                self._port.clearPort()  # drop a late answer before asking again
             self._check(servo_id, result, error, "ping")
             if model != xm430.MODEL_NUMBER:
                 raise HardwareError(
@@ -94,11 +99,11 @@ class DynamixelBus:
     def read_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Present positions (rad) and velocities (rad/s) of all servos, in one sync read (retried when a
         status packet is lost; a servo's error byte is never retried away)."""
-        for attempt in range(SYNC_READ_ATTEMPTS):
+        for attempt in range(STATUS_ATTEMPTS):
             try:
                 return self._sync_read()
             except _LostStatus as lost:
-                if attempt == SYNC_READ_ATTEMPTS - 1:
+                if attempt == STATUS_ATTEMPTS - 1:
                     raise HardwareError(str(lost)) from None
                 self._port.clearPort()  # drop what is left of the late answers before asking again
         raise AssertionError("unreachable")
