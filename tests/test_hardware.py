@@ -247,42 +247,42 @@ def test_an_emulator_that_cannot_start_says_why():
         EmulatorProcess(CONFIG, faults=("boom",))
 
 
-def test_a_lost_ping_answer_is_asked_again(monkeypatch):
+@pytest.fixture
+def emulated_bus():
+    """Our bus driver on a running emulator's servo port."""
     with EmulatorProcess(CONFIG) as emulator:
         c = emulator.config
         bus = DynamixelBus(c.dynamixel_port, c.dynamixel_baud, c.servo_ids, xm430.SERVO_NAMES)
         try:
-            real, lost = bus._packets.ping, []
-
-            def loses_the_first_answer(port, servo_id):
-                if not lost:
-                    lost.append(servo_id)
-                    return 0, sdk.COMM_RX_TIMEOUT, 0
-                return real(port, servo_id)
-
-            monkeypatch.setattr(bus._packets, "ping", loses_the_first_answer)
-            bus.ping_all()
-            assert lost == [c.servo_ids[0]]
+            yield bus
         finally:
             bus.close()
 
 
-def test_a_lost_status_packet_is_asked_again_not_taken_for_a_silent_servo(monkeypatch):
-    with EmulatorProcess(CONFIG) as emulator:
-        c = emulator.config
-        bus = DynamixelBus(c.dynamixel_port, c.dynamixel_baud, c.servo_ids, xm430.SERVO_NAMES)
-        try:
-            real, lost = bus._packets.readRx, []
+def test_a_lost_ping_answer_is_asked_again(monkeypatch, emulated_bus):
+    real, lost = emulated_bus._packets.ping, []
 
-            def loses_the_first_answer(port, servo_id, length):
-                if not lost:  # as the SDK's reader ends a timed-out read: the port is free again
-                    lost.append(servo_id)
-                    port.is_using = False
-                    return [], sdk.COMM_RX_TIMEOUT, 0
-                return real(port, servo_id, length)
+    def loses_the_first_answer(port, servo_id):
+        if not lost:
+            lost.append(servo_id)
+            return 0, sdk.COMM_RX_TIMEOUT, 0
+        return real(port, servo_id)
 
-            monkeypatch.setattr(bus._packets, "readRx", loses_the_first_answer)
-            positions, _ = bus.read_state()
-            assert lost == [c.servo_ids[0]] and np.all(np.isfinite(positions))
-        finally:
-            bus.close()
+    monkeypatch.setattr(emulated_bus._packets, "ping", loses_the_first_answer)
+    emulated_bus.ping_all()
+    assert lost == [emulated_bus.ids[0]]
+
+
+def test_a_lost_status_packet_is_asked_again_not_taken_for_a_silent_servo(monkeypatch, emulated_bus):
+    real, lost = emulated_bus._packets.readRx, []
+
+    def loses_the_first_answer(port, servo_id, length):
+        if not lost:  # as the SDK's reader ends a timed-out read: the port is free again
+            lost.append(servo_id)
+            port.is_using = False
+            return [], sdk.COMM_RX_TIMEOUT, 0
+        return real(port, servo_id, length)
+
+    monkeypatch.setattr(emulated_bus._packets, "readRx", loses_the_first_answer)
+    positions, _ = emulated_bus.read_state()
+    assert lost == [emulated_bus.ids[0]] and np.all(np.isfinite(positions))

@@ -283,20 +283,21 @@ def evaluate(policy: GoalPolicy, envs: Sequence[gym.Env], seeds: list[int]) -> f
     successes = 0
     with torch.no_grad():
         for first in range(0, len(seeds), len(envs)):
-            running = list(zip(envs, seeds[first : first + len(envs)]))
-            observations = [env.reset(seed=seed)[0] for env, seed in running]
+            chunk = seeds[first : first + len(envs)]
+            running = list(envs[: len(chunk)])
+            observations = [env.reset(seed=seed)[0] for env, seed in zip(running, chunk)]
             while running:
                 actions = policy(
                     torch.as_tensor(np.stack([o["observation"] for o in observations])),
                     torch.as_tensor(np.stack([o["desired_goal"] for o in observations])),
                 ).numpy()
                 still_running, observations_left = [], []
-                for (env, seed), action in zip(running, actions):
+                for env, action in zip(running, actions):
                     observation, _, terminated, truncated, info = env.step(action)
                     if terminated or truncated:
                         successes += bool(info["is_success"])
                     else:
-                        still_running.append((env, seed))
+                        still_running.append(env)
                         observations_left.append(observation)
                 running, observations = still_running, observations_left
     return successes / len(seeds)
