@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import hashlib
 import io
 import itertools
-import json
 import os
 import socket
 import time
@@ -21,7 +19,7 @@ import numpy as np
 from mlflow.entities import RunStatus
 
 from lever_flow import tracking
-from lever_flow.workflow.engine import ERROR_TAG, error_line, run_workflow, stage_results
+from lever_flow.workflow.engine import ERROR_TAG, content_hash, error_line, run_workflow, stage_results
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError, load_workflow
 
 EXECUTORS = ("local", "ray")
@@ -171,8 +169,7 @@ def load_variants(file: str | Path, variants: list[Variant], threads: int | None
 
 def variant_key(loaded: LoadedWorkflow, code: str) -> str:
     """What a run of a sweep depends on: its resolved workflow and the code."""
-    blob = json.dumps({"workflow": loaded.document, "code": code}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return content_hash({"workflow": loaded.document, "code": code})
 
 
 # --- running ---------------------------------------------------------------------------------------------

@@ -41,12 +41,15 @@ def _plain(value):
     return value
 
 
+def content_hash(document: dict) -> str:
+    """A short, stable hash of a JSON-able document (cache and rerun keys)."""
+    blob = json.dumps(document, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
 def stage_hash(kind: str, params, upstream_hashes: list[str], code: str) -> str:
     """What a stage's result depends on: its kind and resolved parameters, its inputs, the code."""
-    blob = json.dumps(
-        {"kind": kind, "params": _plain(params), "upstream": upstream_hashes, "code": code}, sort_keys=True
-    )
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return content_hash({"kind": kind, "params": _plain(params), "upstream": upstream_hashes, "code": code})
 
 
 def _cached_run(experiment_id: str, stage: str, config_hash: str) -> str | None:
