@@ -107,6 +107,29 @@ def test_loss_clips_the_target_and_penalises_large_actions(algorithm):
     assert (with_penalty - without).item() == pytest.approx(actions.square().mean().item(), rel=1e-4)
 
 
+def test_the_ddpg_losses_equal_torchrls_plus_the_penalty_and_move_the_right_networks():
+    """Our DDPG losses call the networks directly; TorchRL's own path through its wrappers must agree."""
+    from torchrl.objectives import DDPGLoss
+
+    agent = make_agent(PointGoalEnv(), TINY)
+    for p in agent.loss.target_value_network_params.values(True, True):  # targets unlike the networks
+        p.data.add_(0.1)
+    batch = _batch(agent, reward=-1.0)
+    ours, info = agent.loss.loss_value(batch.clone())
+    torchrls, torchrl_info = DDPGLoss.loss_value(agent.loss, batch.clone())
+    assert ours.item() == pytest.approx(torchrls.item(), rel=1e-5)
+    assert torch.allclose(info["target_value"], torchrl_info["target_value"], atol=1e-6)
+    penalty = agent.actor(batch["observation"], batch["desired_goal"]).square().mean()
+    actor_loss, _ = agent.loss.loss_actor(batch.clone())
+    torchrl_actor_loss, _ = DDPGLoss.loss_actor(agent.loss, batch.clone())
+    assert actor_loss.item() == pytest.approx(torchrl_actor_loss.item() + penalty.item(), rel=1e-5)
+    actor_loss.backward()  # the actor's loss moves the actor, never the critic
+    assert all(p.grad is None for p in agent.critic.parameters())
+    assert all(p.grad is not None for p in agent.actor.parameters())
+    ours.backward()
+    assert all(p.grad is not None for p in agent.critic.parameters())
+
+
 def _batch(agent, reward=-1.0, n=32):
     g = torch.Generator().manual_seed(0)
     rand = lambda *shape: torch.rand(*shape, generator=g)  # noqa: E731

@@ -39,7 +39,12 @@ def _clipped_estimator(loss, value_network, config: AgentConfig) -> None:
 
 class HERDDPGLoss(DDPGLoss):
     """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s'))))^2; actor: -Q(s, pi(s)) + action_l2 mean(pi(s)^2).
-    Target actor and critic are both delayed (Polyak-averaged by ``SoftUpdate``)."""
+    Target actor and critic are both delayed (Polyak-averaged by ``SoftUpdate``).
+
+    ``DDPGLoss`` keeps the parameters, their targets and the value estimator. The two losses call the
+    wrapped networks on tensors rather than through their ``TensorDictModule`` wrappers, and only the
+    targets are swapped in (the networks already hold ``actor_network_params`` and
+    ``value_network_params``): the wrappers and swaps cost ~1 ms of an ~7 ms update here (issue #4)."""
 
     value_loss_key = "loss_value"
 
@@ -48,25 +53,37 @@ class HERDDPGLoss(DDPGLoss):
         _clipped_estimator(self, self.actor_critic, config)
         self.action_l2 = config.action_l2
 
+    def _inputs(self, tensordict: TensorDictBase, prefix: tuple = ()) -> tuple[torch.Tensor, torch.Tensor]:
+        observation_key, goal_key = self.actor_network.in_keys
+        return tensordict.get((*prefix, observation_key)), tensordict.get((*prefix, goal_key))
+
+    def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        actor, critic = self.actor_network.module, self.value_network.module
+        with torch.no_grad():
+            next_observation, next_goal = self._inputs(tensordict, ("next",))
+            with self._cached_target_params.to_module(self.actor_critic, preserve_module_state=False):
+                next_value = critic(next_observation, next_goal, actor(next_observation, next_goal))
+            target = self.value_estimator.value_estimate(tensordict, next_value=next_value).squeeze(-1)
+        observation, goal = self._inputs(tensordict)
+        predicted = critic(observation, goal, tensordict.get(self.actor_network.out_keys[0])).squeeze(-1)
+        return (predicted - target).square().mean(), {
+            "pred_value": predicted.detach(),
+            "target_value": target,
+        }
+
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        acting = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            acting = self.actor_network(acting)
+        observation, goal = self._inputs(tensordict)
+        action = self.actor_network.module(observation, goal)
+        # the critic judges the action but is not moved by this loss
         with self._cached_detached_value_params.to_module(self.value_network, preserve_module_state=False):
-            acting = self.value_network(acting)
-        action = acting.get(self.actor_network.out_keys[0])
-        q = acting.get(self.tensor_keys.state_action_value).squeeze(-1)
+            q = self.value_network.module(observation, goal, action).squeeze(-1)
         return -q.mean() + self.action_l2 * action.square().mean(), {}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         loss_value, info = self.loss_value(tensordict)
         loss_actor, _ = self.loss_actor(tensordict)
         return TensorDict(
-            {
-                "loss_actor": loss_actor,
-                "loss_value": loss_value,
-                "q_mean": info["pred_value"].mean().detach(),
-            },
+            {"loss_actor": loss_actor, "loss_value": loss_value, "q_mean": info["pred_value"].mean()},
             batch_size=[],
         )
 

@@ -133,8 +133,7 @@ class Agent:
         return batch
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One gradient step of the critic (and, unless TD3 delays it, the actor) on a raw replay batch."""
-        batch = self.normalize(batch)
+        """One gradient step of the critic (and, unless TD3 delays it, the actor) on a normalised batch."""
         self.critic_optimizer.zero_grad()
         self.actor_optimizer.zero_grad()
         update_actor = self.config.algorithm == "ddpg" or self.updates % self.config.td3_actor_delay == 0
@@ -367,10 +366,13 @@ def train(
             agent.observation_normalizer.update(fresh.get("observation"))
             agent.goal_normalizer.update(fresh.get("desired_goal"))
             collect_time += time.perf_counter() - t
-            # 3. gradient updates on relabelled batches, then the targets follow
+            # 3. gradient updates on relabelled batches, then the targets follow; neither replay nor
+            # normaliser changes during the updates, so the cycle's batches are drawn and normalised at once
             t = time.perf_counter()
-            for _ in range(config.updates_per_cycle):
-                losses.append(agent.update(agent.replay.sample(config.batch_size)))
+            drawn = agent.replay.sample(config.updates_per_cycle * config.batch_size)
+            drawn = agent.normalize(drawn.reshape(config.updates_per_cycle, config.batch_size))
+            for batch in drawn.unbind(0):
+                losses.append(agent.update(batch))
             agent.target_updater.step()
             update_time += time.perf_counter() - t
             bar.update()
