@@ -1,6 +1,6 @@
 """DDPG + HER in PyBullet on the paper's budget (50 epochs x 30 episodes), against its floor.
 
-    python benchmarks/train_pybullet.py [--seeds 3] [--epochs 50] [--eval-episodes 100]
+    python benchmarks/train_pybullet.py [--seeds 3] [--epochs 50] [--eval-episodes 100] [--algorithm td3]
 
 For each seed: success rate per epoch (10 deterministic test episodes), wall time, env steps/s and
 updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training).
@@ -95,6 +95,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--epochs", type=int, default=AgentConfig.epochs)
     parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--algorithm", choices=("ddpg", "td3"), default=AgentConfig.algorithm)
     parser.add_argument(
         "--save",
         type=Path,
@@ -105,14 +106,14 @@ def main() -> None:
 
     runs = []
     for seed in range(args.seeds):
-        config = AgentConfig(seed=seed, epochs=args.epochs)
+        config = AgentConfig(seed=seed, epochs=args.epochs, algorithm=args.algorithm)
         task = TaskConfig(grasp_start_probability=config.grasp_start_probability)
         make_env = functools.partial(LeverPyBulletEnv, task)
         start = time.perf_counter()
         result = train(make_env, config, progress=True)
         wall = time.perf_counter() - start
         args.save.mkdir(parents=True, exist_ok=True)
-        result.agent.save(args.save / pretrained_file(seed, args.epochs))
+        result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm))
         with contextlib.closing(make_env()) as env:
             seeds = held_out_seeds(seed, args.eval_episodes)
             held_out = summary(run_episodes(env, result.agent.state_policy(), seeds))
@@ -161,6 +162,7 @@ def main() -> None:
     report = {
         "benchmark": "train_pybullet",
         "epochs": args.epochs,
+        "algorithm": args.algorithm,
         "median_held_out_success": float(np.median([r["held_out_success"] for r in runs])),
         "median_wall_s": median_wall,
         "floor_s": round(floor, 1),

@@ -49,9 +49,9 @@ def env_factory(params: TrainParams, randomised: bool | None = None):
     return functools.partial(env_class(params.backend), task)
 
 
-def pretrained_file(seed: int, epochs: int) -> str:
+def pretrained_file(seed: int, epochs: int, algorithm: str = "ddpg") -> str:
     """A pretrained agent's file in the cache (``train_pybullet.py --save`` writes the same)."""
-    return f"pretrain_seed{seed}_epochs{epochs}.pt"
+    return f"pretrain_seed{seed}_epochs{epochs}{'' if algorithm == 'ddpg' else '_' + algorithm}.pt"
 
 
 def pretrained(seed: int, epochs: int, cache: Path) -> tuple[Path, float]:

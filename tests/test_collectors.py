@@ -1,6 +1,7 @@
 """Parallel collection (issue #9): worker processes and Ray actors collect whole episodes, one per row,
 with the training policy's latest weights, reproducibly; bad collector settings are refused."""
 
+import copy
 import dataclasses
 
 import pytest
@@ -30,8 +31,9 @@ GREEDY = AgentConfig(
     ("settings", "message"),
     [
         ({"workers": 0, "backend": "multiprocess"}, "workers=0 must be at least 1"),
-        ({"backend": "threads"}, "backend='threads' is not one of local, multiprocess, ray"),
+        ({"backend": "threads"}, "backend='threads' is not one of local, multiprocess, ray, background"),
         ({"workers": 2}, "workers=2 needs backend multiprocess or ray"),
+        ({"workers": 2, "backend": "background"}, "workers=2: backend background has one worker process"),
     ],
 )
 def test_bad_collector_settings_are_refused(settings, message):
@@ -120,5 +122,41 @@ def test_seeded_training_with_worker_processes_is_reproducible():
     workers = CollectorConfig(2, "multiprocess")
     a, b = (train(PointGoalEnv, config, collection=workers, progress=False) for _ in range(2))
     assert a.agent.env_steps == 2 * EPISODES * HORIZON
+    for x, y in zip(a.agent.actor.parameters(), b.agent.actor.parameters()):
+        assert torch.equal(x, y)
+
+
+def test_a_background_worker_collects_the_next_cycle_with_the_weights_of_the_last():
+    """``background``: while a cycle trains, the worker collects the next one with the weights the
+    policy had when the last batch arrived; then it takes the new ones."""
+    agent = make_agent(PointGoalEnv(), GREEDY)
+    collector = make_collector(PointGoalEnv, agent, CollectorConfig(1, "background"))
+    collector.set_seed(0)
+    batches = iter(collector)
+    first = next(batches)  # the worker now collects the second batch with these weights...
+    before = copy.deepcopy(agent.policy)
+    with torch.no_grad():  # ...while the training changes them
+        for parameter in agent.actor.parameters():
+            parameter.add_(torch.randn_like(parameter))
+    second, third = next(batches), next(batches)
+    collector.shutdown()
+    with torch.no_grad():
+        torch.testing.assert_close(second["action"], before(second["observation"], second["desired_goal"]))
+        torch.testing.assert_close(third["action"], agent.policy(third["observation"], third["desired_goal"]))
+    for batch in (first, second, third):
+        episodes = as_episodes(batch, HORIZON)
+        assert torch.equal(episodes["next", "observation"][:, :-1], episodes["observation"][:, 1:])
+    starts = {
+        tuple(b["desired_goal"][i, 0].tolist()) for b in (first, second, third) for i in range(EPISODES)
+    }
+    assert len(starts) == 3 * EPISODES  # every episode a new one
+
+
+def test_seeded_training_with_a_background_worker_is_reproducible():
+    config = dataclasses.replace(GREEDY, noise_eps=0.2, random_eps=0.18, updates_per_cycle=2, test_episodes=2)
+    config = dataclasses.replace(config, epochs=1, episodes_per_epoch=3 * EPISODES, batch_size=32)
+    background = CollectorConfig(1, "background")
+    a, b = (train(PointGoalEnv, config, collection=background, progress=False) for _ in range(2))
+    assert a.agent.env_steps == 3 * EPISODES * HORIZON
     for x, y in zip(a.agent.actor.parameters(), b.agent.actor.parameters()):
         assert torch.equal(x, y)

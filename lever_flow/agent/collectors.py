@@ -16,7 +16,7 @@ from collections.abc import Callable
 import gymnasium as gym
 import torch
 from tensordict.nn import TensorDictModule
-from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
+from torchrl.collectors import AsyncCollector, BaseCollector, Collector, MultiSyncCollector
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from lever_flow.agent.config import CollectorConfig
@@ -46,19 +46,26 @@ def build_collector(
     common = {"frames_per_batch": episodes * horizon, "reset_at_each_iter": True}
     if config.backend == "local":
         return Collector(envs(), policy, total_frames=-1, auto_register_policy_transforms=False, **common)
+    processes = {
+        "num_threads": torch_threads,  # the training process keeps its threads (the default takes them)
+        "update_at_each_batch": True,
+        # workers act with a copy of the weights, refreshed before each batch, not the live tensors
+        "weight_sync_schemes": {"policy": SharedMemWeightSyncScheme(atomic=True)},
+        "auto_register_policy_transforms": False,
+    }
     if config.backend == "multiprocess":
         return MultiSyncCollector(
             [envs] * config.workers,
             policy,
             total_frames=-1,
             cat_results="stack",  # [workers, episodes per worker, horizon]
-            num_threads=torch_threads,  # the training process keeps its threads (the default takes them)
-            update_at_each_batch=True,
-            # workers act with a copy of the weights, refreshed before each batch, not the live tensors
-            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-            auto_register_policy_transforms=False,
+            **processes,
             **common,
         )
+    if config.backend == "background":
+        # one worker: it gets the weights and starts the next batch as soon as it hands one over, so
+        # batch k+1 is collected with the weights the training had when batch k arrived
+        return AsyncCollector(envs, policy, total_frames=-1, **processes, **common)
     from torchrl.collectors.distributed import RayCollector  # imports Ray: only when asked for
 
     collector = RayCollector(

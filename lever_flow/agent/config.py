@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-CollectorBackend = Literal["local", "multiprocess", "ray"]
+CollectorBackend = Literal["local", "multiprocess", "ray", "background"]
 COLLECTOR_BACKENDS: tuple[str, ...] = CollectorBackend.__args__
 
 
@@ -76,7 +76,9 @@ class CollectorConfig:
     """Where a train stage's episodes are collected: ``local``, in the training process (TorchRL's
     ``Collector``); ``multiprocess``, in ``workers`` processes (``MultiSyncCollector``); ``ray``, in
     ``workers`` Ray actors on a local Ray instance (``RayCollector``). The episodes of a cycle are split
-    evenly over the workers."""
+    evenly over the workers. ``background``: one worker process collects the next cycle's episodes while
+    the training process updates on the last ones (``AsyncCollector``), so they come from the policy
+    one cycle older; it is seeded once, so a resumed run does not repeat the episodes exactly."""
 
     __pydantic_config__ = {"extra": "forbid"}
 
@@ -92,6 +94,13 @@ class CollectorConfig:
             raise ValueError(
                 f"workers={self.workers} needs backend multiprocess or ray (local is one process)"
             )
+        if self.backend == "background" and self.workers != 1:
+            raise ValueError(f"workers={self.workers}: backend background has one worker process")
+
+    @property
+    def prefetches(self) -> bool:
+        """Whether the next cycle's episodes are collected while the current cycle trains."""
+        return self.backend == "background"
 
     def episodes_per_worker(self, episodes_per_cycle: int) -> int:
         if episodes_per_cycle % self.workers:

@@ -333,8 +333,11 @@ def train(
         if agent.saved_episodes is not None:
             agent.replay.extend(agent.saved_episodes)
             agent.saved_episodes = None
+    collection = collection or CollectorConfig()
     rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
-    collector = make_collector(make_env, agent, collection or CollectorConfig())
+    collector = make_collector(make_env, agent, collection)
+    if collection.prefetches:  # its worker runs ahead: seeded once, not per cycle
+        collector.set_seed(config.seed + agent.episodes)
     batches = iter(collector)
     torch.set_rng_state(rng)
     reward_fn = reward_fn_of(test_env)
@@ -346,9 +349,11 @@ def train(
         epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
         losses = []
         for _ in range(config.cycles_per_epoch):
-            # 1. collect whole episodes with exploration; each cycle is seeded by the episode count
+            # 1. collect whole episodes with exploration; each cycle is seeded by the episode count (a
+            # prefetching collector, whose worker runs a cycle ahead, was seeded once)
             t = time.perf_counter()
-            collector.set_seed(config.seed + agent.episodes)
+            if not collection.prefetches:
+                collector.set_seed(config.seed + agent.episodes)
             episodes = as_episodes(next(batches), agent.horizon)
             agent.replay.extend(episodes)
             agent.episodes += episodes.shape[0]
@@ -376,11 +381,14 @@ def train(
             agent.target_updater.step()
             update_time += time.perf_counter() - t
             bar.update()
+            # a prefetching worker collects all epoch long
+            collected = time.perf_counter() - epoch_start if collection.prefetches else collect_time
+            steps_per_s = (agent.env_steps - first_step) / max(collect_total + collected, 1e-9)
             bar.set_postfix(
-                epoch=agent.epoch + 1,
-                success=f"{last_success:.2f}",
-                steps_per_s=f"{(agent.env_steps - first_step) / max(collect_total + collect_time, 1e-9):.0f}",
+                epoch=agent.epoch + 1, success=f"{last_success:.2f}", steps_per_s=f"{steps_per_s:.0f}"
             )
+        if collection.prefetches:
+            collect_time = time.perf_counter() - epoch_start
         # 4. deterministic test episodes on held-out seeds
         agent.epoch += 1
         seeds = [
