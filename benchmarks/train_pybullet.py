@@ -1,6 +1,7 @@
 """DDPG + HER in PyBullet on the paper's budget (50 epochs x 30 episodes), against its floor.
 
     python benchmarks/train_pybullet.py [--seeds 3] [--epochs 50] [--eval-episodes 100] [--algorithm td3]
+                                        [--collector background --torch-threads 1]
 
 For each seed: success rate per epoch (10 deterministic test episodes), wall time, env steps/s and
 updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training).
@@ -26,7 +27,7 @@ from transfer import pretrained_file
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
-from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.config import COLLECTOR_BACKENDS, AgentConfig, CollectorConfig
 from lever_flow.agent.networks import Actor, Critic
 from lever_flow.agent.train import adam, held_out_seeds, train
 from lever_flow.episodes import run_episodes, summary
@@ -96,6 +97,8 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=AgentConfig.epochs)
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--algorithm", choices=("ddpg", "td3"), default=AgentConfig.algorithm)
+    parser.add_argument("--collector", choices=COLLECTOR_BACKENDS, default=CollectorConfig.backend)
+    parser.add_argument("--torch-threads", type=int, default=AgentConfig.torch_threads)
     parser.add_argument(
         "--save",
         type=Path,
@@ -106,11 +109,13 @@ def main() -> None:
 
     runs = []
     for seed in range(args.seeds):
-        config = AgentConfig(seed=seed, epochs=args.epochs, algorithm=args.algorithm)
+        config = AgentConfig(
+            seed=seed, epochs=args.epochs, algorithm=args.algorithm, torch_threads=args.torch_threads
+        )
         task = TaskConfig(grasp_start_probability=config.grasp_start_probability)
         make_env = functools.partial(LeverPyBulletEnv, task)
         start = time.perf_counter()
-        result = train(make_env, config, progress=True)
+        result = train(make_env, config, collection=CollectorConfig(backend=args.collector), progress=True)
         wall = time.perf_counter() - start
         args.save.mkdir(parents=True, exist_ok=True)
         result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm))
@@ -137,7 +142,7 @@ def main() -> None:
         )
         print(f"seed {seed}: held-out success {held_out['success_rate']:.2f}, {wall:.0f} s", flush=True)
 
-    config = AgentConfig(epochs=args.epochs)
+    config = AgentConfig(epochs=args.epochs, torch_threads=args.torch_threads)
     update_s, physics_s = bare_update_seconds(config), bare_physics_seconds()
     eval_steps = args.epochs * config.test_episodes * 100
     floor = runs[0]["updates"] * update_s + (runs[0]["env_steps"] + eval_steps) * physics_s
@@ -155,7 +160,8 @@ def main() -> None:
             f"{r['updates_per_s']:>9.1f}  {curve}"
         )
     print(
-        f"floor: bare update {update_s * 1000:.1f} ms x {runs[0]['updates']} + bare physics "
+        f"floor ({args.torch_threads} torch threads): bare update {update_s * 1000:.1f} ms "
+        f"x {runs[0]['updates']} + bare physics "
         f"{physics_s * 1000:.2f} ms x {runs[0]['env_steps'] + eval_steps} steps = {floor:.0f} s; "
         f"median wall {median_wall:.0f} s = {median_wall / floor:.2f} x floor"
     )
@@ -163,6 +169,8 @@ def main() -> None:
         "benchmark": "train_pybullet",
         "epochs": args.epochs,
         "algorithm": args.algorithm,
+        "collector": args.collector,
+        "torch_threads": args.torch_threads,
         "median_held_out_success": float(np.median([r["held_out_success"] for r in runs])),
         "median_wall_s": median_wall,
         "floor_s": round(floor, 1),
