@@ -1,14 +1,15 @@
 """DDPG + HER in PyBullet on the paper's budget (50 epochs x 30 episodes), against its floor.
 
     python benchmarks/train_pybullet.py [--seeds 3] [--epochs 50] [--eval-episodes 100] [--algorithm td3]
-                                        [--collector background --torch-threads 1]
+                                        [--collector background --torch-threads 1] [--held-out-every 10]
 
 For each seed: success rate per epoch (10 deterministic test episodes), wall time, env steps/s and
 updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training).
 In the same run it measures the floor: a bare PyTorch update of the same networks on a batch of the same
 size (no TorchRL, no replay), and the bare physics of the same number of env steps (``sim.step``). Targets
 (issue #4): median held-out success >= 0.95, the budget in <= 10 minutes, wall time <= 1.15 x the floor.
-Prints a table and a final JSON line.
+Prints a table and a final JSON line. ``--held-out-every N`` also scores the held-out episodes every N
+epochs (a learning curve on 100 episodes instead of 10; the time it takes is not counted in the wall time).
 """
 
 from __future__ import annotations
@@ -91,6 +92,29 @@ def bare_physics_seconds(steps: int = 2000) -> float:
     return elapsed / steps
 
 
+def held_out_summary(make_env, agent, seed: int, episodes: int) -> dict:
+    """The agent's deterministic policy on the seed's held-out episodes."""
+    with contextlib.closing(make_env()) as env:
+        return summary(run_episodes(env, agent.state_policy(), held_out_seeds(seed, episodes)))
+
+
+class HeldOutCurve:
+    """An ``on_epoch`` callback: held-out success every ``every`` epochs, and the seconds that took."""
+
+    def __init__(self, make_env, seed: int, episodes: int, every: int):
+        self.make_env, self.seed, self.episodes, self.every = make_env, seed, episodes, every
+        self.success: dict[int, float] = {}
+        self.seconds = 0.0
+
+    def __call__(self, metrics, agent) -> None:
+        if self.every and metrics.epoch % self.every == 0:
+            start = time.perf_counter()
+            self.success[metrics.epoch] = held_out_summary(self.make_env, agent, self.seed, self.episodes)[
+                "success_rate"
+            ]
+            self.seconds += time.perf_counter() - start
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
@@ -99,6 +123,7 @@ def main() -> None:
     parser.add_argument("--algorithm", choices=("ddpg", "td3"), default=AgentConfig.algorithm)
     parser.add_argument("--collector", choices=COLLECTOR_BACKENDS, default=CollectorConfig.backend)
     parser.add_argument("--torch-threads", type=int, default=AgentConfig.torch_threads)
+    parser.add_argument("--held-out-every", type=int, default=0, help="epochs (0: only after the last)")
     parser.add_argument(
         "--save",
         type=Path,
@@ -114,19 +139,20 @@ def main() -> None:
         )
         task = TaskConfig(grasp_start_probability=config.grasp_start_probability)
         make_env = functools.partial(LeverPyBulletEnv, task)
+        curve = HeldOutCurve(make_env, seed, args.eval_episodes, args.held_out_every)
         start = time.perf_counter()
-        result = train(make_env, config, collection=CollectorConfig(backend=args.collector), progress=True)
-        wall = time.perf_counter() - start
+        collection = CollectorConfig(backend=args.collector)
+        result = train(make_env, config, collection=collection, on_epoch=curve, progress=True)
+        wall = time.perf_counter() - start - curve.seconds
         args.save.mkdir(parents=True, exist_ok=True)
         result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm))
-        with contextlib.closing(make_env()) as env:
-            seeds = held_out_seeds(seed, args.eval_episodes)
-            held_out = summary(run_episodes(env, result.agent.state_policy(), seeds))
+        held_out = held_out_summary(make_env, result.agent, seed, args.eval_episodes)
         history = result.history
         runs.append(
             {
                 "seed": seed,
                 "success_per_epoch": [m.success_rate for m in history],
+                "held_out_success_per_epoch": curve.success,
                 "held_out_success": held_out["success_rate"],
                 "held_out_success_home": held_out["success_rate_home"],
                 "held_out_success_grasp": held_out["success_rate_grasp"],
@@ -153,12 +179,16 @@ def main() -> None:
     )
     print(f"\n{header}  success per epoch (every 5th)")
     for r in runs:
-        curve = " ".join(f"{s:.1f}" for s in r["success_per_epoch"][4::5])
+        tests = " ".join(f"{s:.1f}" for s in r["success_per_epoch"][4::5])
         print(
             f"{r['seed']:>4} {r['held_out_success']:>9.2f} {r['held_out_success_home']:>5.2f} "
             f"{r['held_out_success_grasp']:>5.2f} {r['wall_s']:>7.0f} {r['env_steps_per_s']:>8.0f} "
-            f"{r['updates_per_s']:>9.1f}  {curve}"
+            f"{r['updates_per_s']:>9.1f}  {tests}"
         )
+    for r in runs:
+        if r["held_out_success_per_epoch"]:
+            held_out = " ".join(f"{e}:{s:.2f}" for e, s in r["held_out_success_per_epoch"].items())
+            print(f"seed {r['seed']} held-out success at epoch  {held_out}")
     print(
         f"floor ({args.torch_threads} torch threads): bare update {update_s * 1000:.1f} ms "
         f"x {runs[0]['updates']} + bare physics "
