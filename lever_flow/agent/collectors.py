@@ -3,7 +3,8 @@
 Whatever the backend, a batch is whole episodes: each worker steps a ``GoalEnvBatch`` of its share of the
 cycle's episodes for one horizon from a reset (``reset_at_each_iter``), so HER only ever sees complete
 trajectories. Workers act with the training policy's latest weights: the collectors send them before each
-batch (``update_policy_weights_``). ``set_seed(s)`` seeds every worker's envs and exploration noise.
+batch (``update_policy_weights_``); the ``background`` worker, which collects while the training runs, gets
+them when it hands a batch over. ``set_seed(s)`` seeds every worker's envs and exploration noise.
 """
 
 from __future__ import annotations
