@@ -25,7 +25,10 @@ class DynamicsRandomization:
     handle_length: Range = (0.095, 0.105)  # m from the axis to the handle's centre
     actuator_gain_scale: Range = (0.7, 1.3)  # times the arm servos' stiffness (damping stays critical)
     observation_noise: Range = (0.0, 0.003)  # std of Gaussian noise added to each observation entry
-    action_delay_probability: float = 0.5  # chance that an episode applies each action one step late
+    # chance that an episode applies each action one step late. Off by default: the 20-dim state holds no
+    # record of the pending action, so a delayed episode is only partly observable, and fine-tuning under
+    # a 0.5 chance of delay lost most of what the pretrained policy could do (benchmarks/transfer.py)
+    action_delay_probability: float = 0.0
 
     def __post_init__(self):
         for name in (

@@ -47,8 +47,12 @@ def test_draws_are_seeded_per_episode_and_within_range():
     for d in draws:
         assert ON.lever_friction[0] <= d.lever_friction <= ON.lever_friction[1]
         assert ON.handle_length[0] <= d.handle_length <= ON.handle_length[1]
-        assert d.action_delay in (0, 1)
-    assert {d.action_delay for d in draws} == {0, 1}
+        assert d.action_delay == 0  # delay is off unless asked for...
+    delayed, delays = make(action_delay_probability=0.5), set()  # ...and drawn per episode when asked
+    for seed in range(20):
+        delayed.reset(seed=seed)
+        delays.add(delayed.dynamics.action_delay)
+    assert delays == {0, 1}
 
 
 def test_sampled_values_reach_the_model():
