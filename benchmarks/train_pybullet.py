@@ -1,7 +1,8 @@
 """DDPG + HER in PyBullet on the paper's budget (50 epochs x 30 episodes), against its floor.
 
-    python benchmarks/train_pybullet.py [--seeds 3] [--epochs 50] [--eval-episodes 100] [--algorithm td3]
-                                        [--collector background --torch-threads 1] [--held-out-every 10]
+    python benchmarks/train_pybullet.py [--seeds 3] [--first-seed 0] [--epochs 50] [--eval-episodes 100]
+                                        [--algorithm td3] [--collector background --torch-threads 1]
+                                        [--held-out-every 10]
 
 For each seed: success rate per epoch (10 deterministic test episodes), wall time, env steps/s and
 updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training).
@@ -118,6 +119,7 @@ class HeldOutCurve:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed, first-seed + 1, ...")
     parser.add_argument("--epochs", type=int, default=AgentConfig.epochs)
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--algorithm", choices=("ddpg", "td3"), default=AgentConfig.algorithm)
@@ -133,7 +135,7 @@ def main() -> None:
     args = parser.parse_args()
 
     runs = []
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         config = AgentConfig(
             seed=seed, epochs=args.epochs, algorithm=args.algorithm, torch_threads=args.torch_threads
         )
