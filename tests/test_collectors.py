@@ -116,12 +116,14 @@ def test_a_seeded_collector_seeds_its_exploration_noise():
     assert torch.equal(actions[0], actions[1]) and not torch.equal(actions[0], actions[2])
 
 
-def test_seeded_training_with_worker_processes_is_reproducible():
+@pytest.mark.parametrize(
+    ("collection", "cycles"), [(CollectorConfig(2, "multiprocess"), 2), (CollectorConfig(1, "background"), 3)]
+)
+def test_seeded_training_with_worker_processes_is_reproducible(collection, cycles):
     config = dataclasses.replace(GREEDY, noise_eps=0.2, random_eps=0.18, updates_per_cycle=2, test_episodes=2)
-    config = dataclasses.replace(config, epochs=1, episodes_per_epoch=2 * EPISODES, batch_size=32)
-    workers = CollectorConfig(2, "multiprocess")
-    a, b = (train(PointGoalEnv, config, collection=workers, progress=False) for _ in range(2))
-    assert a.agent.env_steps == 2 * EPISODES * HORIZON
+    config = dataclasses.replace(config, epochs=1, episodes_per_epoch=cycles * EPISODES, batch_size=32)
+    a, b = (train(PointGoalEnv, config, collection=collection, progress=False) for _ in range(2))
+    assert a.agent.env_steps == cycles * EPISODES * HORIZON
     for x, y in zip(a.agent.actor.parameters(), b.agent.actor.parameters()):
         assert torch.equal(x, y)
 
@@ -150,13 +152,3 @@ def test_a_background_worker_collects_the_next_cycle_with_the_weights_of_the_las
         tuple(b["desired_goal"][i, 0].tolist()) for b in (first, second, third) for i in range(EPISODES)
     }
     assert len(starts) == 3 * EPISODES  # every episode a new one
-
-
-def test_seeded_training_with_a_background_worker_is_reproducible():
-    config = dataclasses.replace(GREEDY, noise_eps=0.2, random_eps=0.18, updates_per_cycle=2, test_episodes=2)
-    config = dataclasses.replace(config, epochs=1, episodes_per_epoch=3 * EPISODES, batch_size=32)
-    background = CollectorConfig(1, "background")
-    a, b = (train(PointGoalEnv, config, collection=background, progress=False) for _ in range(2))
-    assert a.agent.env_steps == 3 * EPISODES * HORIZON
-    for x, y in zip(a.agent.actor.parameters(), b.agent.actor.parameters()):
-        assert torch.equal(x, y)
