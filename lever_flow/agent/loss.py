@@ -44,7 +44,7 @@ class HERDDPGLoss(DDPGLoss):
     ``DDPGLoss`` keeps the parameters, their targets and the value estimator. The two losses call the
     wrapped networks on tensors rather than through their ``TensorDictModule`` wrappers, and only the
     targets are swapped in (the networks already hold ``actor_network_params`` and
-    ``value_network_params``): the wrappers and swaps cost ~1 ms of an ~7 ms update here (issue #4)."""
+    ``value_network_params``): that saved 0.3–0.5 ms of a ~6.5 ms update measured alone (issue #4)."""
 
     value_loss_key = "loss_value"
 
