@@ -55,6 +55,13 @@ def forward_kinematics(q: np.ndarray) -> np.ndarray:
     return np.array([offset + rho_from_axis * math.cos(heading), rho_from_axis * math.sin(heading), z])
 
 
+def heading_to(point) -> float:
+    """Joint 1's angle that turns the arm's vertical plane through ``point`` (x, y in the base frame). The
+    plane holds joint 1's axis, which stands in front of the base frame's origin: atan2 about the origin
+    would leave the point up to 6 mm aside of the plane the arm moves in."""
+    return math.atan2(float(point[1]), float(point[0]) - _J1.xyz[0])
+
+
 def to_arm_plane(point: np.ndarray, heading: float) -> tuple[float, float]:
     """A point (x, y, z) in the base frame as (rho, z) in the arm plane at joint1 = ``heading``."""
     offset = _J1.xyz[0]

@@ -155,7 +155,17 @@ def to_mjcf() -> str:
 
     equality = ET.SubElement(mujoco, "equality")  # one servo drives both fingers
     left, right = GRIPPER_JOINT_NAMES
-    ET.SubElement(equality, "joint", name="finger_coupling", joint1=right, joint2=left, polycoef="0 1 0 0 0")
+    # a rigid linkage: the constraint as stiff as the time step allows (MuJoCo's default lets the coupled
+    # finger stray 4 mm from the driven one while the gripper moves)
+    ET.SubElement(
+        equality,
+        "joint",
+        name="finger_coupling",
+        joint1=right,
+        joint2=left,
+        polycoef="0 1 0 0 0",
+        solref=f"{2 * TIMESTEP:.9g} 1",
+    )
 
     actuator = ET.SubElement(mujoco, "actuator")
     for name in ARM_JOINT_NAMES:

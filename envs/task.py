@@ -86,8 +86,9 @@ class Episode:
 
     @property
     def heading(self) -> float:
-        """Joint 1 faces the lever: theta1 = atan2(y_lever, x_lever)."""
-        return math.atan2(float(self.lever_position[1]), float(self.lever_position[0]))
+        """Joint 1 faces the lever: theta1 = atan2(y_lever, x_lever), about joint 1's axis, so the arm moves
+        in the lever's plane (SPEC §1)."""
+        return kinematics.heading_to(self.lever_position)
 
 
 def compute_reward(achieved_goal, desired_goal, threshold: float = TaskConfig.success_threshold):
@@ -162,7 +163,7 @@ def validate_lever_position(position) -> np.ndarray:
         position = np.append(position, 0.0)
     if abs(position[2]) > 1e-9:
         raise ValueError(f"lever_position z must be 0 (the lever stands on the table), got {position[2]}")
-    heading = math.atan2(position[1], position[0])
+    heading = kinematics.heading_to(position)
     for angle in (-TaskConfig.angle_range, 0.0, TaskConfig.angle_range):
         if grasp_joints(position, heading, angle) is None:
             distance = math.hypot(position[0], position[1])

@@ -6,7 +6,6 @@ Evaluation, deployment, the Rerun recordings and the explain stage all read and 
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from envs.kinematics import heading_to
 from envs.lever_env import LeverEnv
 from envs.task import ACTION_NAMES, START_KINDS, STATE_NAMES, handle_position
 
@@ -56,7 +56,7 @@ class EpisodeRecord:
         handle at the start."""
         start = self.states[0]
         lever = start[LEVER_BASE].astype(float)
-        handle = handle_position(lever, math.atan2(lever[1], lever[0]), float(start[LEVER_ANGLE]))
+        handle = handle_position(lever, heading_to(lever), float(start[LEVER_ANGLE]))
         return {
             "start_goal_gap": float(abs(start[LEVER_ANGLE] - start[GOAL_ANGLE])),
             "ee_lever_distance": float(np.linalg.norm(self.end_effector[0] - handle)),

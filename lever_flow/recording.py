@@ -7,13 +7,13 @@ values under ``/shap/...``) line up with it in the viewer.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from envs.kinematics import heading_to
 from envs.params import ARM, LEVER, LEVER_PIVOT_HEIGHT, LEVER_STICK_WIDTH
 from envs.task import ACTION_NAMES, handle_position
 from lever_flow.episodes import GOAL_ANGLE, LEVER_ANGLE, LEVER_BASE, EpisodeRecord
@@ -72,7 +72,7 @@ def record_episode(record: EpisodeRecord, path: str | Path, recording_id: str) -
     stream = rr.RecordingStream(RERUN_APP_ID, recording_id=recording_id)
     stream.save(path, default_blueprint=blueprint())
     lever = record.states[0, LEVER_BASE].astype(float)
-    heading = math.atan2(lever[1], lever[0])  # the lever's plane faces the robot base
+    heading = heading_to(lever)  # the lever's plane is the arm's
     pivot = lever + np.array([0.0, 0.0, LEVER_PIVOT_HEIGHT])
     goal = float(record.states[0, GOAL_ANGLE])
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from envs.kinematics import heading_to
 from envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_JOINT_NAMES, LEVER, Box, Model, Sphere
 from envs.task import STATE_NAMES
 
@@ -99,7 +100,7 @@ def arm_poses(state: np.ndarray) -> dict[str, Pose]:
 
 
 def lever_poses(lever_position: np.ndarray, lever_angle: float) -> dict[str, Pose]:
-    """The lever's links: its base at ``lever_position``, its plane facing the robot base (SPEC §1)."""
-    heading = math.atan2(float(lever_position[1]), float(lever_position[0]))
+    """The lever's links: its base at ``lever_position``, its plane the arm's (SPEC §1)."""
+    heading = heading_to(lever_position)
     root = (_axis_angle((0, 0, 1), heading), np.asarray(lever_position, dtype=float))
     return link_poses(LEVER, {_LEVER_JOINT: lever_angle}, root)

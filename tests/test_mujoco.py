@@ -111,14 +111,38 @@ def test_the_fingers_move_no_faster_than_the_gripper_servo():
 
 
 def test_one_servo_drives_both_fingers():
+    """A rigid linkage: the fingers stay together while they move, not only once they stop (MuJoCo's
+    default soft coupling let one stray 4 mm from the other)."""
     env = LeverMuJoCoEnv()
     obs, _ = env.reset(seed=0)  # home: nothing between the fingers
-    for _ in range(10):
-        obs, *_ = env.step(np.array([0, 0, 0, -1.0]))
-    left, right = obs["observation"][4:6]
-    assert left == pytest.approx(right, abs=2e-4)
-    assert left == pytest.approx(params.GRIPPER_CLOSED, abs=1e-3)
+    apart = []
+    for gripper in [-1.0] * 10 + [1.0] * 10:
+        obs, *_ = env.step(np.array([0, 0, 0, gripper]))
+        apart.append(abs(obs["observation"][4] - obs["observation"][5]))
+        if len(apart) == 10:
+            assert obs["observation"][4] == pytest.approx(params.GRIPPER_CLOSED, abs=1e-3)
     env.close()
+    assert max(apart) < 5e-4
+
+
+@pytest.mark.parametrize("env_class", [LeverMuJoCoEnv, LeverPyBulletEnv])
+@pytest.mark.parametrize("bearing", [-0.5, 0.5])
+def test_the_gripper_closes_on_the_handle_without_pushing_the_arm_aside(env_class, bearing):
+    """The handle sits in the arm's plane at every bearing, so the fingers meet it together. Off the plane
+    (the heading about the base origin, 6 mm aside at these bearings) MuJoCo's gripper pushed joint 1
+    0.024 rad aside to pinch it, and PyBullet's uncoupled fingers closed 11 mm apart, as no real
+    gripper can: a policy learned such grips in PyBullet and lost them in MuJoCo."""
+    env = env_class()
+    position = (0.22 * np.cos(bearing), 0.22 * np.sin(bearing))
+    env.reset(
+        seed=0, options={"start": "grasp", "lever_position": position, "lever_angle": 0.3, "goal": -0.3}
+    )
+    for _ in range(5):
+        obs, *_ = env.step(np.array([0, 0, 0, -1.0]))
+    joints = obs["observation"]
+    env.close()
+    assert joints[0] == pytest.approx(env.episode.heading, abs=0.005)
+    assert joints[4] == pytest.approx(joints[5], abs=0.001)
 
 
 def test_the_scene_loads_in_mujoco_directly():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from envs import task
-from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN
+from envs.params import ARM, GRIPPER_CLOSED, GRIPPER_OPEN
 
 CONFIG = task.TaskConfig()
 
@@ -44,9 +44,17 @@ def test_every_sampled_lever_position_can_be_grasped_over_the_goal_range():
             assert task.grasp_joints(episode.lever_position, episode.heading, angle) is not None
 
 
-def test_heading_is_atan2_of_the_lever_position():
-    episode = task.sample_episode(np.random.default_rng(3), CONFIG, {"lever_position": (0.2, 0.05)})
-    assert episode.heading == pytest.approx(math.atan2(0.05, 0.2))
+def test_the_arm_turns_its_plane_through_the_lever():
+    """SPEC §1: the arm moves in the lever's plane. That plane holds joint 1's axis, 12 mm in front of the
+    base frame's origin: atan2 about the origin left a lever at bearing 0.5 rad 6 mm aside."""
+    joint1_x = ARM.joint("joint1").xyz[0]
+    for position in [(0.2, 0.05), (0.16, 0.12), (0.25, -0.11)]:
+        episode = task.sample_episode(np.random.default_rng(3), CONFIG, {"lever_position": position})
+        heading = episode.heading
+        assert heading == pytest.approx(math.atan2(position[1], position[0] - joint1_x))
+        for point in (episode.lever_position, task.handle_position(episode.lever_position, heading, 0.7)):
+            aside = -(point[0] - joint1_x) * math.sin(heading) + point[1] * math.cos(heading)
+            assert abs(aside) < 1e-12
 
 
 def test_options_fix_the_initial_conditions():

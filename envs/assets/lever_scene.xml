@@ -63,7 +63,7 @@
     <camera name="overview" pos="0.75 -0.55 0.45" xyaxes="0.59 0.81 0 -0.3 0.22 0.93" />
   </worldbody>
   <equality>
-    <joint name="finger_coupling" joint1="gripper_right_joint" joint2="gripper_left_joint" polycoef="0 1 0 0 0" />
+    <joint name="finger_coupling" joint1="gripper_right_joint" joint2="gripper_left_joint" polycoef="0 1 0 0 0" solref="0.004 1" />
   </equality>
   <actuator>
     <position name="joint1" joint="joint1" kp="50" dampratio="1" ctrlrange="-3.14159265 3.14159265" forcerange="-4.1 4.1" />

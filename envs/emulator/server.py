@@ -8,7 +8,6 @@ Faults for tests and drills: a silent sensor, a servo hardware error, a servo th
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import select
@@ -25,6 +24,7 @@ from envs.emulator.bus import Bus, Servo
 from envs.hardware import xm430
 from envs.hardware.lever_sensor import IDENTITY, LINE_PERIOD, angle_to_adc
 from envs.hardware.robot import HardwareConfig
+from envs.kinematics import heading_to
 from envs.mujoco_sim import MuJoCoSim
 from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN, HOME
 
@@ -82,7 +82,7 @@ class Emulator:
         self.config, self.faults, self.log = config, list(faults), log
         self.sim = MuJoCoSim()
         x, y = config.lever_position
-        heading = math.atan2(y, x)
+        heading = heading_to((x, y))
         self.sim.reset(np.array([x, y, 0.0]), heading, 0.0, np.array([heading, *HOME[1:]]), GRIPPER_OPEN)
         self.servos = {servo_id: Servo(servo_id) for servo_id in config.servo_ids}
         self.bus = Bus(self.servos)
@@ -141,7 +141,7 @@ class Emulator:
                     x, y, angle = (float(v) for v in line[2:].split(","))
                 except ValueError:
                     continue  # like the sketch, ignore what it cannot read
-                self.sim.place_lever(np.array([x, y, 0.0]), math.atan2(y, x), angle)
+                self.sim.place_lever(np.array([x, y, 0.0]), heading_to((x, y)), angle)
 
     def _send_lever_line(self, now: float) -> None:
         if self._lever_silent:
