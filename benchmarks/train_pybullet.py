@@ -147,7 +147,8 @@ def main() -> None:
         result = train(make_env, config, collection=collection, on_epoch=curve, progress=True)
         wall = time.perf_counter() - start - curve.seconds
         args.save.mkdir(parents=True, exist_ok=True)
-        result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm))
+        # with its replay: a fine-tune can draw on the pretraining's episodes (upstream_replay_share)
+        result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm), include_replay=True)
         held_out = held_out_summary(make_env, result.agent, seed, args.eval_episodes)
         history = result.history
         runs.append(

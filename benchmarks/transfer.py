@@ -63,7 +63,7 @@ def pretrained(seed: int, epochs: int, cache: Path) -> tuple[Path, float]:
     start = time.perf_counter()
     result = train(env_factory(params), params.agent, progress=False)
     cache.mkdir(parents=True, exist_ok=True)
-    result.agent.save(path)
+    result.agent.save(path, include_replay=True)
     return path, time.perf_counter() - start
 
 

@@ -220,3 +220,24 @@ def test_the_policy_artefact_maps_the_20_dim_state_and_exports():
     np.testing.assert_array_equal(
         policy.policy.observation_normalizer.mean.numpy(), agent.observation_normalizer.mean.numpy()
     )
+
+
+def test_a_fine_tune_draws_its_upstream_share_of_every_batch_from_the_upstream_replay(tmp_path):
+    pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
+    pretrain.agent.save(tmp_path / "pretrain.pt", include_replay=True)
+    pretrain.agent.save(tmp_path / "no_replay.pt")
+    config = dataclasses.replace(TINY, epochs=1, upstream_replay_share=0.25)
+    agent = Agent.fine_tune_from(tmp_path / "pretrain.pt", config)
+    assert agent.upstream_episodes.shape[0] == TINY.episodes_per_epoch
+    # mark the upstream episodes: no action of the fine-tune's own can be 5
+    agent.upstream_episodes.set("action", torch.full_like(agent.upstream_episodes.get("action"), 5.0))
+    train(PointGoalEnv, config, agent=agent, progress=False)
+    assert len(agent.replay) == config.episodes_per_epoch  # its own episodes apart from the upstream's
+    batches = agent.sample(6, 128)
+    assert batches.shape == (6, 128)
+    from_upstream = (batches.get("action")[..., 0] == 5.0).sum(-1)
+    assert from_upstream.tolist() == [32] * 6
+    with pytest.raises(ValueError, match="no_replay.pt: upstream_replay_share=0.25 needs a checkpoint"):
+        Agent.fine_tune_from(tmp_path / "no_replay.pt", config)
+    with pytest.raises(ValueError, match="upstream_replay_share=1.0 must be in"):
+        AgentConfig(upstream_replay_share=1.0)

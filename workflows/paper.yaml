@@ -14,7 +14,8 @@ stages:
     needs: [pretrain]
     params:
       backend: mujoco
-      agent: {epochs: 10, episodes_per_epoch: 30, lr_actor: 8.0e-4, lr_critic: 8.0e-4}
+      # half of every batch from the pretraining's replay (ours): the fine-tune then keeps what PyBullet taught
+      agent: {epochs: 10, episodes_per_epoch: 30, lr_actor: 8.0e-4, lr_critic: 8.0e-4, upstream_replay_share: 0.5}
       task: {randomization: {enabled: true}}
   deploy:
     kind: deploy

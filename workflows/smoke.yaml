@@ -14,7 +14,7 @@ stages:
     params:
       backend: mujoco
       agent: {epochs: 1, episodes_per_epoch: 2, updates_per_cycle: 5, test_episodes: 2, batch_size: 64,
-              lr_actor: 8.0e-4, lr_critic: 8.0e-4}
+              lr_actor: 8.0e-4, lr_critic: 8.0e-4, upstream_replay_share: 0.5}
       task: {randomization: {enabled: true}}
       eval_episodes: 4
   deploy:

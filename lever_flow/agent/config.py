@@ -33,6 +33,10 @@ class AgentConfig:
     episodes_per_epoch: int = 30  # the paper: 50 x 30 = 1500 training episodes
     test_episodes: int = 10  # deterministic, per epoch: success_rate
     grasp_start_probability: float = 0.5  # training episodes that start grasping the lever
+    # fine-tuning (ours): this share of every batch comes from the upstream stage's replay, the episodes of
+    # the simulator it was trained in (RLPD's symmetric sampling), so the critic is not refit to the
+    # first few episodes of the new simulator alone; needs a checkpoint saved with its replay
+    upstream_replay_share: float = 0.0
     norm_clip: float = 5.0  # normalised inputs are clipped to +-norm_clip
     norm_eps: float = 0.01  # floor on the normaliser's std
     td3_policy_noise: float = 0.2  # td3: std of the noise on the target action...
@@ -51,6 +55,8 @@ class AgentConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        if not 0.0 <= self.upstream_replay_share < 1.0:
+            raise ValueError(f"upstream_replay_share={self.upstream_replay_share} must be in [0, 1)")
         if self.episodes_per_epoch % self.episodes_per_cycle:
             raise ValueError(
                 f"episodes_per_epoch={self.episodes_per_epoch} is not a multiple of "

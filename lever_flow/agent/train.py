@@ -113,6 +113,9 @@ class Agent:
         self.replay_generator = torch.Generator().manual_seed(config.seed)
         self.replay: HindsightReplayBuffer | None = None  # made by train(), which knows the env's reward
         self.saved_episodes: TensorDictBase | None = None  # a checkpoint's replay, until train() refills
+        # fine-tuning: the upstream stage's episodes, drawn from at config.upstream_replay_share
+        self.upstream_replay: HindsightReplayBuffer | None = None
+        self.upstream_episodes: TensorDictBase | None = None
         self.epoch = self.env_steps = self.updates = self.episodes = 0
 
     @property
@@ -131,6 +134,19 @@ class Agent:
             )
             batch.set((*prefix, "desired_goal"), self.goal_normalizer(batch.get((*prefix, "desired_goal"))))
         return batch
+
+    def sample(self, batches: int, batch_size: int) -> TensorDictBase:
+        """``batches`` normalised batches of relabelled transitions, [batches, batch_size]: each with its
+        ``upstream_replay_share`` from the upstream stage's replay when fine-tuning."""
+        upstream = (
+            round(self.config.upstream_replay_share * batch_size) if self.upstream_replay is not None else 0
+        )
+        own = batch_size - upstream
+        drawn = self.replay.sample(batches * own).reshape(batches, own)
+        if upstream:
+            prior = self.upstream_replay.sample(batches * upstream).reshape(batches, upstream)
+            drawn = torch.cat([drawn, prior], dim=1)
+        return self.normalize(drawn)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One gradient step of the critic (and, unless TD3 delays it, the actor) on a normalised batch."""
@@ -156,10 +172,18 @@ class Agent:
     @classmethod
     def fine_tune_from(cls, path: str | Path, config: AgentConfig) -> Agent:
         """A new agent that starts from a checkpoint's networks, targets and normalisers, with fresh
-        optimisers at ``config``'s learning rates, an empty replay buffer and its own counters."""
+        optimisers at ``config``'s learning rates, an empty replay buffer and its own counters; with
+        ``config.upstream_replay_share`` it also draws on the checkpoint's replay."""
         state = torch.load(path, weights_only=False)
         agent = cls(config, *state["sizes"])
         agent._load_policy_and_critic(state)
+        if config.upstream_replay_share > 0:
+            if "replay" not in state:
+                raise ValueError(
+                    f"{path}: upstream_replay_share={config.upstream_replay_share} needs a checkpoint "
+                    "saved with its replay buffer, and this one has none"
+                )
+            agent.upstream_episodes = state["replay"]
         return agent
 
     def _load_policy_and_critic(self, state: dict) -> None:
@@ -193,6 +217,8 @@ class Agent:
         }
         if include_replay and self.replay is not None:
             state["replay"] = self.replay.buffer.storage[: len(self.replay)].clone()
+        if include_replay and self.upstream_episodes is not None:
+            state["upstream_replay"] = self.upstream_episodes
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -206,6 +232,7 @@ class Agent:
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
         self.saved_episodes = state.get("replay")
+        self.upstream_episodes = state.get("upstream_replay")
 
     def save(self, path: str | Path, include_replay: bool = False) -> None:
         torch.save(self.state_dict(include_replay), path)
@@ -257,9 +284,9 @@ def make_collector(make_env: EnvFactory, agent: Agent, collection: CollectorConf
     )
 
 
-def make_replay(agent: Agent, env: gym.Env) -> HindsightReplayBuffer:
+def make_replay(agent: Agent, env: gym.Env, size: int | None = None) -> HindsightReplayBuffer:
     return HindsightReplayBuffer(
-        agent.config.buffer_size,
+        size or agent.config.buffer_size,
         agent.horizon,
         reward_fn_of(env),
         agent.config.relabel_ratio,
@@ -333,6 +360,9 @@ def train(
         if agent.saved_episodes is not None:
             agent.replay.extend(agent.saved_episodes)
             agent.saved_episodes = None
+    if agent.upstream_episodes is not None and agent.upstream_replay is None:
+        agent.upstream_replay = make_replay(agent, test_env, agent.upstream_episodes.numel())
+        agent.upstream_replay.extend(agent.upstream_episodes)
     collection = collection or CollectorConfig()
     rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
     collector = make_collector(make_env, agent, collection)
@@ -374,8 +404,7 @@ def train(
             # 3. gradient updates on relabelled batches, then the targets follow; neither replay nor
             # normaliser changes during the updates, so the cycle's batches are drawn and normalised at once
             t = time.perf_counter()
-            drawn = agent.replay.sample(config.updates_per_cycle * config.batch_size)
-            drawn = agent.normalize(drawn.reshape(config.updates_per_cycle, config.batch_size))
+            drawn = agent.sample(config.updates_per_cycle, config.batch_size)
             for batch in drawn.unbind(0):
                 losses.append(agent.update(batch))
             agent.target_updater.step()

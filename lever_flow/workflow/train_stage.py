@@ -63,7 +63,9 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
 
         result = train(make_env, config, agent=agent, collection=params.collector, on_epoch=log_epoch)
         agent = result.agent
-        agent.save(path)
+        # with the replay: the checkpoint resumes exactly, and a fine-tune downstream draws on its episodes
+        # (upstream_replay_share)
+        agent.save(path, include_replay=True)
         mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
         log_policy(agent)
     policy = agent.state_policy()
