@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs  # noqa: F401  (registers the env)
-from envs import task
+from envs import kinematics, task
 from envs.params import GRIPPER_CLOSED
 
 
@@ -66,7 +66,7 @@ def test_observation_matches_the_episode(env):
     obs, info = env.reset(seed=5)
     episode = env.episode
     o = obs["observation"]
-    assert o[0] == pytest.approx(np.arctan2(episode.lever_position[1], episode.lever_position[0]), abs=1e-6)
+    assert o[0] == pytest.approx(kinematics.heading_to(episode.lever_position), abs=1e-6)  # faces the lever
     np.testing.assert_allclose(o[12:15], episode.lever_position, atol=1e-6)
     assert obs["achieved_goal"][0] == o[18] == pytest.approx(episode.lever_angle, abs=1e-6)
     assert obs["desired_goal"][0] == pytest.approx(episode.goal, abs=1e-6)
