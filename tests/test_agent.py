@@ -241,3 +241,21 @@ def test_a_fine_tune_draws_its_upstream_share_of_every_batch_from_the_upstream_r
         Agent.fine_tune_from(tmp_path / "no_replay.pt", config)
     with pytest.raises(ValueError, match="upstream_replay_share=1.0 must be in"):
         AgentConfig(upstream_replay_share=1.0)
+
+
+def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_path):
+    pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
+    pretrain.agent.save(tmp_path / "pretrain.pt", include_replay=True)
+    config = dataclasses.replace(TINY, epochs=2, lr_actor=8e-4, lr_critic=8e-4, upstream_replay_share=0.5)
+    straight = train(
+        PointGoalEnv, config, agent=Agent.fine_tune_from(tmp_path / "pretrain.pt", config), progress=False
+    )
+    one = dataclasses.replace(config, epochs=1)
+    first = train(
+        PointGoalEnv, one, agent=Agent.fine_tune_from(tmp_path / "pretrain.pt", one), progress=False
+    )
+    first.agent.save(tmp_path / "finetune.pt", include_replay=True)
+    resumed = train(PointGoalEnv, one, agent=Agent.load(tmp_path / "finetune.pt"), progress=False)
+    assert resumed.agent.updates == straight.agent.updates
+    for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
+        assert torch.equal(x, y)
