@@ -81,6 +81,10 @@ class HindsightReplayBuffer:
         # the storage is allocated once, at its full size, on the first extend: this view stays valid
         self._stored = self.buffer.storage[: len(self)].select(*TRANSITION_KEYS, strict=False)
 
+    def episodes(self) -> TensorDictBase:
+        """A copy of the stored episodes, [episodes, horizon], as ``extend`` takes them."""
+        return self.buffer.storage[: len(self)].clone()
+
     def sample(self, batch_size: int) -> TensorDictBase:
         if self._stored is None:
             raise RuntimeError("the replay buffer is empty")

@@ -113,7 +113,8 @@ class Agent:
         self.replay_generator = torch.Generator().manual_seed(config.seed)
         self.replay: HindsightReplayBuffer | None = None  # made by train(), which knows the env's reward
         self.saved_episodes: TensorDictBase | None = None  # a checkpoint's replay, until train() refills
-        # fine-tuning: the upstream stage's episodes, drawn from at config.upstream_replay_share
+        # fine-tuning: the upstream stage's episodes, drawn from at config.upstream_replay_share; held as
+        # loaded until train() puts them in their own replay
         self.upstream_replay: HindsightReplayBuffer | None = None
         self.upstream_episodes: TensorDictBase | None = None
         self.epoch = self.env_steps = self.updates = self.episodes = 0
@@ -216,9 +217,9 @@ class Agent:
             },
         }
         if include_replay and self.replay is not None:
-            state["replay"] = self.replay.buffer.storage[: len(self.replay)].clone()
-        if include_replay and self.upstream_episodes is not None:
-            state["upstream_replay"] = self.upstream_episodes
+            state["replay"] = self.replay.episodes()
+        if include_replay and self.upstream_replay is not None:
+            state["upstream_replay"] = self.upstream_replay.episodes()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -363,6 +364,7 @@ def train(
     if agent.upstream_episodes is not None and agent.upstream_replay is None:
         agent.upstream_replay = make_replay(agent, test_env, agent.upstream_episodes.numel())
         agent.upstream_replay.extend(agent.upstream_episodes)
+        agent.upstream_episodes = None  # the replay holds them now
     collection = collection or CollectorConfig()
     rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
     collector = make_collector(make_env, agent, collection)
