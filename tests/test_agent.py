@@ -130,6 +130,29 @@ def test_the_ddpg_losses_equal_torchrls_plus_the_penalty_and_move_the_right_netw
     assert all(p.grad is not None for p in agent.critic.parameters())
 
 
+def test_the_ddpg_targets_follow_the_soft_update_and_a_checkpoint_load(tmp_path):
+    """Our target networks hold the loss's target parameters themselves: what ``SoftUpdate`` and
+    ``load_state_dict`` write there, the targets compute with (TorchRL's path swaps them in each time)."""
+    from torchrl.objectives import DDPGLoss
+
+    def targets(agent):
+        batch = _batch(agent, reward=-1.0)
+        ours = agent.loss.loss_value(batch.clone())[1]["target_value"]
+        return ours, DDPGLoss.loss_value(agent.loss, batch.clone())[1]["target_value"]
+
+    agent = make_agent(PointGoalEnv(), TINY)
+    before, _ = targets(agent)
+    with torch.no_grad():
+        for p in agent.loss.parameters():
+            p.add_(0.5)
+    agent.target_updater.step()
+    ours, torchrls = targets(agent)
+    assert not torch.allclose(ours, before) and torch.allclose(ours, torchrls, atol=1e-6)
+    agent.save(tmp_path / "checkpoint.pt")
+    loaded = Agent.load(tmp_path / "checkpoint.pt")
+    assert torch.allclose(targets(loaded)[0], ours, atol=1e-6)
+
+
 def _batch(agent, reward=-1.0, n=32):
     g = torch.Generator().manual_seed(0)
     rand = lambda *shape: torch.rand(*shape, generator=g)  # noqa: E731

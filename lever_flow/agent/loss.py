@@ -3,6 +3,8 @@ clipped to the range of returns, and an L2 penalty on the actor's actions."""
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
@@ -37,14 +39,22 @@ def _clipped_estimator(loss, value_network, config: AgentConfig) -> None:
     loss._value_estimator = estimator
 
 
+def _holding(network: TensorDictModule, params: TensorDictBase) -> TensorDictModule:
+    """``network`` with ``params`` as its parameters, for good (the tensors themselves, not copies)."""
+    params.to_module(network)
+    return network
+
+
 class HERDDPGLoss(DDPGLoss):
     """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s'))))^2; actor: -Q(s, pi(s)) + action_l2 mean(pi(s)^2).
     Target actor and critic are both delayed (Polyak-averaged by ``SoftUpdate``).
 
     ``DDPGLoss`` keeps the parameters, their targets and the value estimator. The two losses call the
-    wrapped networks on tensors rather than through their ``TensorDictModule`` wrappers, and only the
-    targets are swapped in (the networks already hold ``actor_network_params`` and
-    ``value_network_params``): that saved 0.3–0.5 ms of a ~6.5 ms update measured alone (issue #4)."""
+    wrapped networks on tensors rather than through their ``TensorDictModule`` wrappers; the targets are
+    networks of their own that hold the target parameters (``SoftUpdate`` moves those in place), and the
+    actor's loss freezes the critic instead of swapping detached parameters in: swapping parameters in and
+    out cost ~1 ms of a ~7 ms update (issue #4).
+    """
 
     value_loss_key = "loss_value"
 
@@ -52,20 +62,30 @@ class HERDDPGLoss(DDPGLoss):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
         _clipped_estimator(self, self.actor_critic, config)
         self.action_l2 = config.action_l2
+        # held in a tuple so that they are not registered: their parameters are the loss's target buffers
+        self._targets = tuple(
+            _holding(copy.deepcopy(network), params).module
+            for network, params in (
+                (actor, self.target_actor_network_params),
+                (critic, self.target_value_network_params),
+            )
+        )
 
     def _inputs(self, tensordict: TensorDictBase, prefix: tuple = ()) -> tuple[torch.Tensor, torch.Tensor]:
         observation_key, goal_key = self.actor_network.in_keys
         return tensordict.get((*prefix, observation_key)), tensordict.get((*prefix, goal_key))
 
     def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        actor, critic = self.actor_network.module, self.value_network.module
+        target_actor, target_critic = self._targets
         with torch.no_grad():
             next_observation, next_goal = self._inputs(tensordict, ("next",))
-            with self._cached_target_params.to_module(self.actor_critic, preserve_module_state=False):
-                next_value = critic(next_observation, next_goal, actor(next_observation, next_goal))
+            next_action = target_actor(next_observation, next_goal)
+            next_value = target_critic(next_observation, next_goal, next_action)
             target = self.value_estimator.value_estimate(tensordict, next_value=next_value).squeeze(-1)
         observation, goal = self._inputs(tensordict)
-        predicted = critic(observation, goal, tensordict.get(self.actor_network.out_keys[0])).squeeze(-1)
+        predicted = self.value_network.module(
+            observation, goal, tensordict.get(self.actor_network.out_keys[0])
+        ).squeeze(-1)
         return (predicted - target).square().mean(), {
             "pred_value": predicted.detach(),
             "target_value": target,
@@ -74,9 +94,12 @@ class HERDDPGLoss(DDPGLoss):
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         observation, goal = self._inputs(tensordict)
         action = self.actor_network.module(observation, goal)
-        # the critic judges the action but is not moved by this loss
-        with self._cached_detached_value_params.to_module(self.value_network, preserve_module_state=False):
-            q = self.value_network.module(observation, goal, action).squeeze(-1)
+        critic = self.value_network.module
+        critic.requires_grad_(False)  # the critic judges the action but is not moved by this loss
+        try:
+            q = critic(observation, goal, action).squeeze(-1)
+        finally:
+            critic.requires_grad_(True)
         return -q.mean() + self.action_l2 * action.square().mean(), {}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
