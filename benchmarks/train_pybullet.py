@@ -7,8 +7,10 @@
 For each seed: success rate per epoch (10 deterministic test episodes), wall time, env steps/s and
 updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training).
 In the same run it measures the floor: a bare PyTorch update of the same networks on a batch of the same
-size (no TorchRL, no replay), and the bare physics of the same number of env steps (``sim.step``). Targets
-(issue #4): median held-out success >= 0.95, the budget in <= 10 minutes, wall time <= 1.15 x the floor.
+size (no TorchRL, no replay), and the bare physics of the same number of env steps (``sim.step``), timed
+after every epoch as one bare cycle (a cycle's physics, then its updates), so that machine drift hits both
+alike (see ``Floor``). Targets (issue #4): median held-out success >= 0.95, the budget in <= 10 minutes,
+wall time <= 1.15 x the floor.
 Prints a table and a final JSON line. ``--held-out-every N`` also scores the held-out episodes every N
 epochs (a learning curve on 100 episodes instead of 10; the time it takes is not counted in the wall time).
 """
@@ -35,62 +37,135 @@ from lever_flow.agent.train import adam, held_out_seeds, train
 from lever_flow.episodes import run_episodes, summary
 
 
-def bare_update_seconds(config: AgentConfig, repeats: int = 100) -> float:
-    """One critic and actor update of the same networks and batch size in plain PyTorch."""
-    torch.set_num_threads(config.torch_threads)
-    actor, critic = Actor(19, 1, 4, config.hidden_sizes), Critic(19, 1, 4, config.hidden_sizes)
-    actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
-    actor_opt, critic_opt = (
-        adam(actor.parameters(), config.lr_actor),
-        adam(critic.parameters(), config.lr_critic),
-    )
-    b = config.batch_size
-    obs, goal, action, reward, next_obs = (
-        torch.randn(b, 19),
-        torch.randn(b, 1),
-        torch.rand(b, 4) * 2 - 1,
-        -torch.rand(b, 1),
-        torch.randn(b, 19),
-    )
+class BareUpdate:
+    """A critic and actor update of the same networks and batch size in plain PyTorch (no TorchRL, no
+    replay)."""
 
-    def update():
+    def __init__(self, config: AgentConfig):
+        self.config = config
+        self.actor, self.critic = Actor(19, 1, 4, config.hidden_sizes), Critic(19, 1, 4, config.hidden_sizes)
+        self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
+        self.actor_opt = adam(self.actor.parameters(), config.lr_actor)
+        self.critic_opt = adam(self.critic.parameters(), config.lr_critic)
+        b = config.batch_size
+        self.batch = (
+            torch.randn(b, 19),
+            torch.randn(b, 1),
+            torch.rand(b, 4) * 2 - 1,
+            -torch.rand(b, 1),
+            torch.randn(b, 19),
+        )
+        for _ in range(10):  # warm up
+            self.update()
+
+    def update(self) -> None:
+        config, actor, critic = self.config, self.actor, self.critic
+        obs, goal, action, reward, next_obs = self.batch
         with torch.no_grad():
-            target = reward + config.gamma * critic_target(next_obs, goal, actor_target(next_obs, goal))
-            target = target.clamp(*config.target_clip)
+            next_q = self.critic_target(next_obs, goal, self.actor_target(next_obs, goal))
+            target = (reward + config.gamma * next_q).clamp(*config.target_clip)
         critic_loss = (critic(obs, goal, action) - target).square().mean()
         pi = actor(obs, goal)
         critic.requires_grad_(False)  # the actor's loss moves the actor only
         actor_loss = -critic(obs, goal, pi).mean() + config.action_l2 * pi.square().mean()
         critic.requires_grad_(True)
-        critic_opt.zero_grad()
-        actor_opt.zero_grad()
+        self.critic_opt.zero_grad()
+        self.actor_opt.zero_grad()
         (critic_loss + actor_loss).backward()
-        critic_opt.step()
-        actor_opt.step()
+        self.critic_opt.step()
+        self.actor_opt.step()
 
-    for _ in range(10):
-        update()
-    start = time.perf_counter()
-    for _ in range(repeats):
-        update()
-    return (time.perf_counter() - start) / repeats
+    def seconds(self, repeats: int) -> float:
+        """Seconds per update, over ``repeats`` updates."""
+        start = time.perf_counter()
+        for _ in range(repeats):
+            self.update()
+        return (time.perf_counter() - start) / repeats
 
 
-def bare_physics_seconds(steps: int = 2000) -> float:
-    """One env step's physics (servo targets and substeps), no task logic."""
-    env = LeverPyBulletEnv()
-    env.reset(seed=0, options={"start": "grasp"})
-    rng = np.random.default_rng(0)
-    sim = env.sim
-    targets = [env.sim.state().joint_positions[:4] + 0.1 * rng.uniform(-1, 1, 4) for _ in range(steps)]
-    start = time.perf_counter()
-    for i, target in enumerate(targets):
-        if i % 100 == 0:
-            env.reset(seed=i, options={"start": "grasp" if i % 200 else "home"})
-        sim.step(target, 0.019 if i % 50 < 25 else -0.01)
-    elapsed = time.perf_counter() - start
-    env.close()
-    return elapsed / steps
+class BarePhysics:
+    """One env step's physics (servo targets and substeps, ``sim.step``), no task logic: the env is stepped
+    with uniformly random actions (half the episodes from a grasping start, as in training) and only its
+    ``sim.step`` calls are timed."""
+
+    def __init__(self):
+        self.env = LeverPyBulletEnv()
+        self.rng = np.random.default_rng(0)
+        self.episodes = 0
+        self.elapsed = 0.0
+        step = self.env.sim.step
+
+        def timed_step(*args):
+            start = time.perf_counter()
+            step(*args)
+            self.elapsed += time.perf_counter() - start
+
+        self.env.sim.step = timed_step
+
+    def seconds(self, steps: int) -> float:
+        """Seconds per step, over ``steps`` steps."""
+        self.elapsed = 0.0
+        for i in range(steps):
+            if i % self.env.horizon == 0:
+                self.episodes += 1
+                start = "grasp" if self.episodes % 2 else "home"
+                self.env.reset(seed=self.episodes, options={"start": start})
+            self.env.step(self.rng.uniform(-1, 1, 4).astype(np.float32))
+        return self.elapsed / steps
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class PhysicsClock:
+    """An env factory whose envs time their ``sim.step`` where it runs: with the local collector, the
+    physics of every training and test step of the run, i.e. the bare physics of the very steps it took.
+    (Envs built in worker processes keep their time there: ``complete`` tells.)"""
+
+    def __init__(self, make_env):
+        self.make_env, self.seconds, self.steps = make_env, 0.0, 0
+
+    def __call__(self):
+        env = self.make_env()
+        step = env.sim.step
+
+        def timed_step(*args):
+            start = time.perf_counter()
+            step(*args)
+            self.seconds += time.perf_counter() - start
+            self.steps += 1
+
+        env.sim.step = timed_step
+        return env
+
+    def complete(self, steps: int) -> bool:
+        return self.steps == steps
+
+
+class Floor:
+    """An ``on_epoch`` callback that times one bare cycle after each epoch: bare physics for a cycle's env
+    steps, then a cycle's bare updates, so that the bare updates follow physics as the training loop's do,
+    and drift in the machine's speed over the run hits the floor as it hits the run (its time is not
+    counted in the wall time). The floor is the run's updates at the median bare update, plus the run's own
+    physics time where a ``PhysicsClock`` saw all of it, else its steps at the median bare physics step."""
+
+    def __init__(self, config: AgentConfig):
+        self.config = config
+        self.update, self.physics = BareUpdate(config), BarePhysics()
+        self.update_s: list[float] = []
+        self.physics_s: list[float] = []
+        self.seconds = 0.0
+
+    def __call__(self, metrics, agent) -> None:
+        start = time.perf_counter()
+        torch.set_num_threads(self.config.torch_threads)
+        self.physics_s.append(self.physics.seconds(self.config.episodes_per_cycle * agent.horizon))
+        self.update_s.append(self.update.seconds(self.config.updates_per_cycle))
+        self.seconds += time.perf_counter() - start
+
+    def total(self, updates: int, steps: int, clock: PhysicsClock) -> float:
+        physics = clock.seconds if clock.complete(steps) else steps * float(np.median(self.physics_s))
+        return updates * float(np.median(self.update_s)) + physics
 
 
 def held_out_summary(make_env, agent, seed: int, episodes: int) -> dict:
@@ -124,6 +199,7 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--algorithm", choices=("ddpg", "td3"), default=AgentConfig.algorithm)
     parser.add_argument("--collector", choices=COLLECTOR_BACKENDS, default=CollectorConfig.backend)
+    parser.add_argument("--workers", type=int, default=CollectorConfig.workers, help="collector workers")
     parser.add_argument("--torch-threads", type=int, default=AgentConfig.torch_threads)
     parser.add_argument("--held-out-every", type=int, default=0, help="epochs (0: only after the last)")
     parser.add_argument(
@@ -141,11 +217,23 @@ def main() -> None:
         )
         task = TaskConfig(grasp_start_probability=config.grasp_start_probability)
         make_env = functools.partial(LeverPyBulletEnv, task)
+        clock = PhysicsClock(make_env)  # the training's envs; held-out episodes are not timed
         curve = HeldOutCurve(make_env, seed, args.eval_episodes, args.held_out_every)
+        floor = Floor(config)
+
+        def on_epoch(metrics, agent, callbacks=(curve, floor)):
+            for callback in callbacks:
+                callback(metrics, agent)
+
         start = time.perf_counter()
-        collection = CollectorConfig(backend=args.collector)
-        result = train(make_env, config, collection=collection, on_epoch=curve, progress=True)
-        wall = time.perf_counter() - start - curve.seconds
+        collection = CollectorConfig(workers=args.workers, backend=args.collector)
+        result = train(clock, config, collection=collection, on_epoch=on_epoch, progress=True)
+        wall = time.perf_counter() - start - curve.seconds - floor.seconds
+        floor.physics.close()
+        steps = result.agent.env_steps + args.epochs * config.test_episodes * result.agent.horizon
+        floor_s = floor.total(result.agent.updates, steps, clock)
+        timed = clock.complete(steps)
+        physics_ms = (clock.seconds / steps if timed else float(np.median(floor.physics_s))) * 1000
         args.save.mkdir(parents=True, exist_ok=True)
         # with its replay: a fine-tune can draw on the pretraining's episodes (upstream_replay_share)
         result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm), include_replay=True)
@@ -161,6 +249,13 @@ def main() -> None:
                 "held_out_success_grasp": held_out["success_rate_grasp"],
                 "held_out_final_error_median": round(held_out["final_error_median"], 4),
                 "wall_s": round(wall, 1),
+                "floor_s": round(floor_s, 1),
+                "wall_over_floor": round(wall / floor_s, 3),
+                "bare_update_ms": round(float(np.median(floor.update_s)) * 1000, 2),
+                "physics_ms_per_step": round(physics_ms, 3),
+                "physics_timed_in_the_loop": timed,
+                "bare_physics_ms_per_step": round(float(np.median(floor.physics_s)) * 1000, 3),
+                "steps_with_tests": steps,
                 "env_steps": result.agent.env_steps,
                 "updates": result.agent.updates,
                 "env_steps_per_s": round(float(np.mean([m.env_steps_per_s for m in history])), 1),
@@ -169,48 +264,52 @@ def main() -> None:
                 "critic_loss_per_epoch": [round(m.critic_loss, 5) for m in history],
             }
         )
-        print(f"seed {seed}: held-out success {held_out['success_rate']:.2f}, {wall:.0f} s", flush=True)
+        print(
+            f"seed {seed}: held-out success {held_out['success_rate']:.2f}, {wall:.0f} s "
+            f"({wall / floor_s:.2f} x floor)",
+            flush=True,
+        )
 
-    config = AgentConfig(epochs=args.epochs, torch_threads=args.torch_threads)
-    update_s, physics_s = bare_update_seconds(config), bare_physics_seconds()
-    eval_steps = args.epochs * config.test_episodes * 100
-    floor = runs[0]["updates"] * update_s + (runs[0]["env_steps"] + eval_steps) * physics_s
     median_wall = float(np.median([r["wall_s"] for r in runs]))
+    median_ratio = float(np.median([r["wall_over_floor"] for r in runs]))
 
     header = (
-        f"{'seed':>4} {'held-out':>9} {'home':>5} {'grasp':>5} {'wall s':>7} {'steps/s':>8} {'updates/s':>9}"
+        f"{'seed':>4} {'held-out':>9} {'home':>5} {'grasp':>5} {'wall s':>7} {'floor s':>7} {'x floor':>7} "
+        f"{'steps/s':>8} {'updates/s':>9}"
     )
     print(f"\n{header}  success per epoch (every 5th)")
     for r in runs:
         tests = " ".join(f"{s:.1f}" for s in r["success_per_epoch"][4::5])
         print(
             f"{r['seed']:>4} {r['held_out_success']:>9.2f} {r['held_out_success_home']:>5.2f} "
-            f"{r['held_out_success_grasp']:>5.2f} {r['wall_s']:>7.0f} {r['env_steps_per_s']:>8.0f} "
+            f"{r['held_out_success_grasp']:>5.2f} {r['wall_s']:>7.0f} {r['floor_s']:>7.0f} "
+            f"{r['wall_over_floor']:>7.2f} {r['env_steps_per_s']:>8.0f} "
             f"{r['updates_per_s']:>9.1f}  {tests}"
         )
     for r in runs:
         if r["held_out_success_per_epoch"]:
             held_out = " ".join(f"{e}:{s:.2f}" for e, s in r["held_out_success_per_epoch"].items())
             print(f"seed {r['seed']} held-out success at epoch  {held_out}")
-    print(
-        f"floor ({args.torch_threads} torch threads): bare update {update_s * 1000:.1f} ms "
-        f"x {runs[0]['updates']} + bare physics "
-        f"{physics_s * 1000:.2f} ms x {runs[0]['env_steps'] + eval_steps} steps = {floor:.0f} s; "
-        f"median wall {median_wall:.0f} s = {median_wall / floor:.2f} x floor"
-    )
+    for r in runs:
+        print(
+            f"seed {r['seed']} floor ({args.torch_threads} torch threads): bare update "
+            f"{r['bare_update_ms']:.2f} ms x {r['updates']} + "
+            f"{'its own' if r['physics_timed_in_the_loop'] else 'bare'} physics "
+            f"{r['physics_ms_per_step']:.3f} ms x {r['steps_with_tests']} steps = {r['floor_s']:.0f} s "
+            f"(bare physics alone {r['bare_physics_ms_per_step']:.3f} ms)"
+        )
+    print(f"median wall {median_wall:.0f} s, median {median_ratio:.2f} x floor")
     report = {
         "benchmark": "train_pybullet",
         "epochs": args.epochs,
         "algorithm": args.algorithm,
         "collector": args.collector,
+        "workers": args.workers,
         "torch_threads": args.torch_threads,
         "median_held_out_success": float(np.median([r["held_out_success"] for r in runs])),
         "median_wall_s": median_wall,
-        "floor_s": round(floor, 1),
-        "wall_over_floor": round(median_wall / floor, 3),
-        "bare_update_ms": round(update_s * 1000, 2),
-        "bare_physics_ms_per_step": round(physics_s * 1000, 3),
-        "targets": {"median_held_out_success": 0.95, "wall_s": 600, "wall_over_floor": 1.15},
+        "median_wall_over_floor": median_ratio,
+        "targets": {"median_held_out_success": 0.95, "wall_s": 600, "median_wall_over_floor": 1.15},
         "runs": runs,
     }
     print(json.dumps(report))

@@ -46,7 +46,16 @@ def build_collector(
     envs = functools.partial(GoalEnvBatch, make_env, config.episodes_per_worker(episodes))
     common = {"frames_per_batch": episodes * horizon, "reset_at_each_iter": True}
     if config.backend == "local":
-        return Collector(envs(), policy, total_frames=-1, auto_register_policy_transforms=False, **common)
+        # rows are whole episodes by construction (as_episodes checks): trajectory ids would cost ~7% of a
+        # collected step
+        return Collector(
+            envs(),
+            policy,
+            total_frames=-1,
+            auto_register_policy_transforms=False,
+            track_traj_ids=False,
+            **common,
+        )
     processes = {
         "num_threads": torch_threads,  # the training process keeps its threads (the default takes them)
         "update_at_each_batch": True,
