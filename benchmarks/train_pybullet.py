@@ -9,9 +9,9 @@ updates/s, then success on 100 held-out seeded episodes (half from a grasping st
 In the same run it measures the floor: a bare PyTorch update of the same networks on a batch of the same
 size (no TorchRL, no replay), timed after every epoch as one bare cycle (a cycle's physics, then its
 updates) so that machine drift hits it as it hits the run, and the bare physics of the same env steps: the
-run's own ``sim.step`` time (``PhysicsClock``; with workers in other processes, the bare cycle's physics). Targets (issue #4): median held-out success >= 0.95, the budget in <= 10 minutes,
-wall time <= 1.15 x the floor.
-Prints a table and a final JSON line. ``--held-out-every N`` also scores the held-out episodes every N
+run's own ``sim.step`` time (``PhysicsClock``; with workers in other processes, the bare cycle's physics).
+Targets (issue #4): median held-out success >= 0.95, the budget in <= 10 minutes, wall time <= 1.15 x the
+floor. Prints a table and a final JSON line. ``--held-out-every N`` also scores the held-out episodes every N
 epochs (a learning curve on 100 episodes instead of 10; the time it takes is not counted in the wall time).
 """
 
