@@ -4,6 +4,7 @@ clipped to the range of returns, and an L2 penalty on the actor's actions."""
 from __future__ import annotations
 
 import copy
+import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -62,14 +63,18 @@ class HERDDPGLoss(DDPGLoss):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
         _clipped_estimator(self, self.actor_critic, config)
         self.action_l2 = config.action_l2
-        # held in a tuple so that they are not registered: their parameters are the loss's target buffers
-        self._targets = tuple(
-            _holding(copy.deepcopy(network), params).module
-            for network, params in (
-                (actor, self.target_actor_network_params),
-                (critic, self.target_value_network_params),
+        # held in a tuple so that they are not registered: their parameters are the loss's target buffers.
+        # TorchRL warns when target parameters are read before a ``SoftUpdate`` is made for this loss; the
+        # agent makes it right after
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="No target network updater", category=UserWarning)
+            self._targets = tuple(
+                _holding(copy.deepcopy(network), params).module
+                for network, params in (
+                    (actor, self.target_actor_network_params),
+                    (critic, self.target_value_network_params),
+                )
             )
-        )
 
     def _inputs(self, tensordict: TensorDictBase, prefix: tuple = ()) -> tuple[torch.Tensor, torch.Tensor]:
         observation_key, goal_key = self.actor_network.in_keys
