@@ -209,6 +209,10 @@ def main() -> None:
         help="where each seed's trained agent is saved (benchmarks/transfer.py fine-tunes from there)",
     )
     args = parser.parse_args()
+    try:
+        collection = CollectorConfig(workers=args.workers, backend=args.collector)
+    except ValueError as error:
+        parser.error(str(error))
 
     runs = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
@@ -226,7 +230,6 @@ def main() -> None:
                 callback(metrics, agent)
 
         start = time.perf_counter()
-        collection = CollectorConfig(workers=args.workers, backend=args.collector)
         result = train(clock, config, collection=collection, on_epoch=on_epoch, progress=True)
         wall = time.perf_counter() - start - curve.seconds - floor.seconds
         floor.physics.close()
