@@ -83,40 +83,6 @@ class BareUpdate:
         return (time.perf_counter() - start) / repeats
 
 
-class BarePhysics:
-    """One env step's physics (servo targets and substeps, ``sim.step``), no task logic: the env is stepped
-    with uniformly random actions (half the episodes from a grasping start, as in training) and only its
-    ``sim.step`` calls are timed."""
-
-    def __init__(self):
-        self.env = LeverPyBulletEnv()
-        self.rng = np.random.default_rng(0)
-        self.episodes = 0
-        self.elapsed = 0.0
-        step = self.env.sim.step
-
-        def timed_step(*args):
-            start = time.perf_counter()
-            step(*args)
-            self.elapsed += time.perf_counter() - start
-
-        self.env.sim.step = timed_step
-
-    def seconds(self, steps: int) -> float:
-        """Seconds per step, over ``steps`` steps."""
-        self.elapsed = 0.0
-        for i in range(steps):
-            if i % self.env.horizon == 0:
-                self.episodes += 1
-                start = "grasp" if self.episodes % 2 else "home"
-                self.env.reset(seed=self.episodes, options={"start": start})
-            self.env.step(self.rng.uniform(-1, 1, 4).astype(np.float32))
-        return self.elapsed / steps
-
-    def close(self) -> None:
-        self.env.close()
-
-
 class PhysicsClock:
     """An env factory whose envs time their ``sim.step`` where it runs: with the local collector, the
     physics of every training and test step of the run, i.e. the bare physics of the very steps it took.
@@ -140,6 +106,32 @@ class PhysicsClock:
 
     def complete(self, steps: int) -> bool:
         return self.steps == steps
+
+
+class BarePhysics:
+    """One env step's physics (servo targets and substeps, ``sim.step``), no task logic: the env is stepped
+    with uniformly random actions (half the episodes from a grasping start, as in training) and only its
+    ``sim.step`` calls are timed."""
+
+    def __init__(self):
+        self.clock = PhysicsClock(LeverPyBulletEnv)
+        self.env = self.clock()
+        self.rng = np.random.default_rng(0)
+        self.episodes = 0
+
+    def seconds(self, steps: int) -> float:
+        """Seconds per step, over ``steps`` steps."""
+        before = self.clock.seconds
+        for i in range(steps):
+            if i % self.env.horizon == 0:
+                self.episodes += 1
+                start = "grasp" if self.episodes % 2 else "home"
+                self.env.reset(seed=self.episodes, options={"start": start})
+            self.env.step(self.rng.uniform(-1, 1, 4).astype(np.float32))
+        return (self.clock.seconds - before) / steps
+
+    def close(self) -> None:
+        self.env.close()
 
 
 class Floor:
