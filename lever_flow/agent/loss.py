@@ -54,7 +54,7 @@ class HERDDPGLoss(DDPGLoss):
     wrapped networks on tensors rather than through their ``TensorDictModule`` wrappers; the targets are
     networks of their own that hold the target parameters (``SoftUpdate`` moves those in place), and the
     actor's loss freezes the critic instead of swapping detached parameters in: swapping parameters in and
-    out cost ~1 ms of a ~7 ms update (issue #4).
+    out cost ~0.6 ms of a ~7 ms update measured alone (issue #4; not measurable in the training loop).
     """
 
     value_loss_key = "loss_value"
