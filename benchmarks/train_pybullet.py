@@ -155,9 +155,22 @@ class Floor:
         self.update_s.append(self.update.seconds(self.config.updates_per_cycle))
         self.seconds += time.perf_counter() - start
 
+    def physics_total(self, steps: int, clock: PhysicsClock) -> float:
+        """The floor's physics: the run's own where ``clock`` saw all ``steps``, else the bare cycles'."""
+        return clock.seconds if clock.complete(steps) else steps * float(np.median(self.physics_s))
+
     def total(self, updates: int, steps: int, clock: PhysicsClock) -> float:
-        physics = clock.seconds if clock.complete(steps) else steps * float(np.median(self.physics_s))
-        return updates * float(np.median(self.update_s)) + physics
+        return updates * float(np.median(self.update_s)) + self.physics_total(steps, clock)
+
+
+def chained(*callbacks):
+    """One ``on_epoch`` callback calling each of ``callbacks`` in turn."""
+
+    def on_epoch(metrics, agent) -> None:
+        for callback in callbacks:
+            callback(metrics, agent)
+
+    return on_epoch
 
 
 def held_out_summary(make_env, agent, seed: int, episodes: int) -> dict:
@@ -217,18 +230,14 @@ def main() -> None:
         curve = HeldOutCurve(make_env, seed, args.eval_episodes, args.held_out_every)
         floor = Floor(config)
 
-        def on_epoch(metrics, agent, callbacks=(curve, floor)):
-            for callback in callbacks:
-                callback(metrics, agent)
-
         start = time.perf_counter()
-        result = train(clock, config, collection=collection, on_epoch=on_epoch, progress=True)
+        result = train(clock, config, collection=collection, on_epoch=chained(curve, floor), progress=True)
         wall = time.perf_counter() - start - curve.seconds - floor.seconds
         floor.physics.close()
         steps = result.agent.env_steps + args.epochs * config.test_episodes * result.agent.horizon
         floor_s = floor.total(result.agent.updates, steps, clock)
         timed = clock.complete(steps)
-        physics_ms = (clock.seconds / steps if timed else float(np.median(floor.physics_s))) * 1000
+        physics_ms = floor.physics_total(steps, clock) / steps * 1000
         args.save.mkdir(parents=True, exist_ok=True)
         # with its replay: a fine-tune can draw on the pretraining's episodes (upstream_replay_share)
         result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm), include_replay=True)
