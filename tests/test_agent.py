@@ -55,6 +55,17 @@ def test_networks_have_the_papers_shapes_and_read_the_goal_separately():
     assert not torch.allclose(a, b), "the goal input changes the action"
 
 
+def test_networks_start_as_the_her_reference_codes_glorot_uniform_weights_and_zero_biases():
+    agent = make_agent(_lever_like_env(), AgentConfig())
+    for network in (agent.actor, agent.critic):
+        for layer in (m for m in network.net if isinstance(m, torch.nn.Linear)):
+            bound = (6 / (layer.in_features + layer.out_features)) ** 0.5
+            assert torch.all(layer.bias == 0)
+            assert float(layer.weight.abs().max()) <= bound
+            # uniform on [-bound, bound]; PyTorch's default would be ~0.6 of this for the hidden layers
+            assert float(layer.weight.std()) == pytest.approx(bound / 3**0.5, rel=0.15)
+
+
 def _lever_like_env():
     from envs.pybullet_sim import LeverPyBulletEnv
 

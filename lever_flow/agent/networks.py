@@ -9,12 +9,21 @@ from torch import nn
 from lever_flow.agent.normalizer import Normalizer
 
 
+def linear(inputs: int, outputs: int) -> nn.Linear:
+    """A dense layer initialised as the HER reference code's: Glorot-uniform weights, zero biases
+    (PyTorch's default draws both from a narrower uniform)."""
+    layer = nn.Linear(inputs, outputs)
+    nn.init.xavier_uniform_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
     layers, width = [], inputs
     for size in hidden:
-        layers += [nn.Linear(width, size), nn.ReLU()]
+        layers += [linear(width, size), nn.ReLU()]
         width = size
-    layers.append(nn.Linear(width, outputs))
+    layers.append(linear(width, outputs))
     return nn.Sequential(*layers)
 
 
