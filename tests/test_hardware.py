@@ -23,6 +23,7 @@ from envs.hardware.errors import HardwareError
 from envs.hardware.lever_sensor import adc_to_angle, angle_to_adc, parse_line
 from envs.hardware.robot import LOWER, UPPER, HardwareConfig, Robot, safe_goals
 from envs.hardware.sim import hardware_env
+from envs.kinematics import heading_to
 from envs.task import PAPER_TEST_EPISODES, TaskConfig
 from lever_flow.episodes import run_episode
 
@@ -240,6 +241,28 @@ def test_on_the_real_arm_the_operator_places_the_lever_and_the_reset_waits_for_t
             assert asked[1] == "place the lever at -0.500 rad (within 0.03 rad)"  # the base stays put
         finally:
             env.close()
+
+
+def test_after_an_episode_at_the_handle_the_reset_draws_back_before_it_turns_to_the_next_lever():
+    # an episode that ends with the handle between the fingers (a grasping start the policy never leaves),
+    # then a lever 0.69 rad round: turning there first would push the handle sideways with a finger, and
+    # the arm would stall against the lever (as a deploy of the paper's episodes once did)
+    holding = {**PAPER_TEST_EPISODES[3], "start": "grasp"}
+    elsewhere = PAPER_TEST_EPISODES[4]
+    with EmulatorProcess(CONFIG) as emulator:
+        env = hardware_env(emulator.config, TaskConfig(horizon=10), emulated=True)
+        try:
+            run_episode(env, Still(), options=holding)
+            assert env.sim.state().joint_positions[0] == pytest.approx(heading(holding), abs=0.03)
+            record = run_episode(env, Still(), options=elsewhere)
+            assert record.states[0, 0] == pytest.approx(heading(elsewhere), abs=0.03)  # facing the next lever
+            assert record.states[0, 18] == pytest.approx(elsewhere["lever_angle"], abs=0.03)
+        finally:
+            env.close()
+
+
+def heading(episode: dict) -> float:
+    return float(heading_to(np.asarray(episode["lever_position"])))
 
 
 def test_an_emulator_that_cannot_start_says_why():

@@ -53,10 +53,15 @@ class HardwareSim:
     def reset(self, lever_position, heading, lever_angle, arm_joints, gripper, dynamics=None) -> None:
         if dynamics is not None and dynamics != Dynamics():
             raise ValueError("the real arm cannot randomise its dynamics: turn task.randomization off")
-        # out of the lever's way first: the arm faces the lever from home, gripper open
-        self._move_to(np.array([heading, *HOME[1:]]), GRIPPER_OPEN)
+        # out of the lever's way first: release the handle and draw back to home in the arm's plane, and
+        # only then turn to face the next lever (turning with the handle between the fingers pushes it
+        # sideways, and the arm stalls against the lever)
+        facing = self._state.positions[0]
+        self._move_to(np.array([facing, *HOME[1:]]), GRIPPER_OPEN, "home")
+        if abs(heading - facing) > POSE_TOLERANCE:
+            self._move_to(np.array([heading, *HOME[1:]]), GRIPPER_OPEN, "home facing the lever")
         self._place_lever(lever_position, lever_angle)
-        self._move_to(np.asarray(arm_joints, dtype=float), gripper)
+        self._move_to(np.asarray(arm_joints, dtype=float), gripper, "the episode's start pose")
         self._tick = time.monotonic()
 
     def _wait_period(self) -> None:
@@ -68,8 +73,9 @@ class HardwareSim:
         else:
             self._tick = time.monotonic()
 
-    def _move_to(self, arm: np.ndarray, gripper: float) -> None:
-        """Walk the arm to ``arm`` at ``reset_step`` per period (slowly, through the same safety limits)."""
+    def _move_to(self, arm: np.ndarray, gripper: float, pose: str) -> None:
+        """Walk the arm to ``arm`` (called ``pose`` in errors) at ``reset_step`` per period (slowly, through
+        the same safety limits)."""
         gripper_goal = xm430.finger_to_servo(gripper)
         start = time.monotonic()
         settled_at = None
@@ -82,7 +88,7 @@ class HardwareSim:
             if time.monotonic() - start > POSE_TIMEOUT:
                 worst = int(np.argmax(np.abs(error)))
                 raise HardwareError(
-                    f"the arm did not reach its start pose within {POSE_TIMEOUT:g} s: "
+                    f"the arm did not reach {pose} within {POSE_TIMEOUT:g} s: "
                     f"{xm430.SERVO_NAMES[worst]} is {error[worst]:+.3f} rad off"
                 )
             step = np.clip(error, -self.config.reset_step, self.config.reset_step)
