@@ -243,6 +243,10 @@ def test_on_the_real_arm_the_operator_places_the_lever_and_the_reset_waits_for_t
             env.close()
 
 
+def heading(episode: dict) -> float:
+    return float(heading_to(np.asarray(episode["lever_position"])))
+
+
 def test_after_an_episode_at_the_handle_the_reset_draws_back_before_it_turns_to_the_next_lever():
     # an episode that ends with the handle between the fingers (a grasping start the policy never leaves),
     # then a lever 0.69 rad round: turning there first would push the handle sideways with a finger, and
@@ -259,10 +263,6 @@ def test_after_an_episode_at_the_handle_the_reset_draws_back_before_it_turns_to_
             assert record.states[0, 18] == pytest.approx(elsewhere["lever_angle"], abs=0.03)
         finally:
             env.close()
-
-
-def heading(episode: dict) -> float:
-    return float(heading_to(np.asarray(episode["lever_position"])))
 
 
 def test_an_emulator_that_cannot_start_says_why():
