@@ -162,6 +162,9 @@ class Floor:
     def total(self, updates: int, steps: int, clock: PhysicsClock) -> float:
         return updates * float(np.median(self.update_s)) + self.physics_total(steps, clock)
 
+    def close(self) -> None:
+        self.physics.close()
+
 
 def chained(*callbacks):
     """One ``on_epoch`` callback calling each of ``callbacks`` in turn."""
@@ -233,7 +236,7 @@ def main() -> None:
         start = time.perf_counter()
         result = train(clock, config, collection=collection, on_epoch=chained(curve, floor), progress=True)
         wall = time.perf_counter() - start - curve.seconds - floor.seconds
-        floor.physics.close()
+        floor.close()
         steps = result.agent.env_steps + args.epochs * config.test_episodes * result.agent.horizon
         floor_s = floor.total(result.agent.updates, steps, clock)
         timed = clock.complete(steps)
