@@ -270,6 +270,9 @@ def stage(
 def ui(
     port: Annotated[int, typer.Option(help="Port of the MLflow UI on 127.0.0.1.")] = 5000,
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
+    workers: Annotated[
+        int, typer.Option(help="Server worker processes; one serves one person's browser and starts fastest.")
+    ] = 1,
 ) -> None:
     """Start the MLflow UI on the current store."""
     import os
@@ -279,7 +282,11 @@ def ui(
     uri = tracking.configure(tracking_uri)
     mlflow = os.path.join(os.path.dirname(sys.executable), "mlflow")
     typer.echo(f"MLflow UI for {uri} on http://127.0.0.1:{port}")
-    os.execv(mlflow, [mlflow, "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port)])
+    os.execv(
+        mlflow,
+        [mlflow, "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port)]
+        + ["--workers", str(workers)],
+    )
 
 
 @app.command()

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 from mlflow.tracking import MlflowClient
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -355,7 +356,12 @@ def _engine_in(tmp_path, monkeypatch):
         return run
 
     monkeypatch.setattr(engine, "_stage_runner", runner)
-    return engine, load_workflow(SMOKE), failure
+    # the smoke workflow's first two stages: a failure in the second, then resuming it, is the point
+    document = yaml.safe_load(SMOKE.read_text())
+    document["stages"] = {name: document["stages"][name] for name in ("pretrain", "finetune")}
+    workflow = tmp_path / "two_stages.yaml"
+    workflow.write_text(yaml.safe_dump(document))
+    return engine, load_workflow(workflow), failure
 
 
 @pytest.mark.parametrize(
@@ -403,21 +409,24 @@ def test_a_stage_reruns_inside_an_existing_workflow_run(smoke):
         assert bad.returncode == 2 and len(lines) == 1 and message in lines[0], bad.stderr
 
 
-def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(tmp_path):
-    result = lever_flow(tmp_path, "run", str(SMOKE))
-    assert result.returncode == 0, result.stderr[-2000:]
-    run_id = result.stdout.strip().splitlines()[-1].split()[-1]
-    checkpoints = list(tmp_path.glob("mlruns/*/*/artifacts/checkpoint/agent.pt"))
-    assert len(checkpoints) == 2, [r.info.artifact_uri for r in runs_of(tmp_path)]
-    for checkpoint in checkpoints:
-        checkpoint.unlink()
-    before = len(runs_of(tmp_path))
-    bad = lever_flow(tmp_path, "stage", "finetune", "--run-id", run_id)
+def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(smoke):
+    from urllib.parse import urlparse
+
+    cwd, run_id, _ = smoke
+    pretrain = stages_of(cwd, run_id)["pretrain"]
+    checkpoint = Path(urlparse(pretrain.info.artifact_uri).path) / "checkpoint" / "agent.pt"
+    aside = checkpoint.with_name("agent.pt.aside")
+    before = len(runs_of(cwd))
+    checkpoint.rename(aside)  # put back afterwards: the other checks share this workflow run
+    try:
+        bad = lever_flow(cwd, "stage", "finetune", "--run-id", run_id)
+    finally:
+        aside.rename(checkpoint)
     lines = [line for line in bad.stderr.splitlines() if line.strip()]
     assert bad.returncode == 2 and len(lines) == 1 and "has no checkpoint/agent.pt artefact" in lines[0], (
         bad.stderr
     )
-    assert len(runs_of(tmp_path)) == before
+    assert len(runs_of(cwd)) == before
 
 
 def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
