@@ -2,7 +2,7 @@
 and (with ``--agent``) what a PyBullet-trained policy scores in MuJoCo as MuJoCo's arm servos are made
 stiffer, which tells how much of the transfer gap is the servos' speed.
 
-    python benchmarks/servo_gap.py [--agent benchmarks/.cache/transfer/pretrain_seed0_epochs100.pt]
+    python benchmarks/servo_gap.py [--agent benchmarks/.cache/transfer/pretrain_seed0_epochs100_*.pt]
                                    [--gains 1 2 4 8] [--episodes 100]
 
 Travel: from the home pose, a full action held for 5 steps (joints 2-4: +1, -1, +1 of the 0.1 rad per

@@ -4,11 +4,12 @@ dynamics randomisation.
     python benchmarks/transfer.py [--seeds 3] [--pretrain-epochs 50] [--eval-episodes 100] [--cache DIR]
 
 For each seed: pretrain in PyBullet as `workflows/paper.yaml`'s ``pretrain`` stage (50 x 30 episodes;
-the checkpoint is cached in ``--cache`` so re-runs skip it), measure success in MuJoCo zero-shot, then
-fine-tune as its ``finetune`` stage (10 x 30 episodes at lr 8e-4) once without and once with
-randomisation, and measure again. Every measurement is the train stage's held-out evaluation (the same
-seeds, half the episodes from a grasping start) in MuJoCo without and with randomisation. Target (issue
-#6): success >= 0.9 after fine-tuning. Prints a table, what randomisation changes, and a final JSON line.
+the checkpoint is cached in ``--cache``, named by a hash of the code that trains it, so re-runs of the
+same code skip it), measure success in MuJoCo zero-shot, then fine-tune as its ``finetune`` stage
+(10 x 30 episodes at lr 8e-4) once without and once with randomisation, and measure again. Every
+measurement is the train stage's held-out evaluation (the same seeds, half the episodes from a grasping
+start) in MuJoCo without and with randomisation. Target (issue #6): success >= 0.9 after fine-tuning.
+Prints a table, what randomisation changes, and a final JSON line.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import argparse
 import contextlib
 import dataclasses
 import functools
+import hashlib
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -49,9 +52,24 @@ def env_factory(params: TrainParams, randomised: bool | None = None):
     return functools.partial(env_class(params.backend), task)
 
 
+ROOT = PAPER.parent.parent
+# what a pretrained agent depends on: a checkpoint made by other code is not reused
+PRETRAIN_SOURCES = ("lever_flow/agent/*.py", "envs/*.py", "envs/assets/*", "workflows/paper.yaml")
+
+
+def code_fingerprint() -> str:
+    """8 hex digits of a hash of ``PRETRAIN_SOURCES``' contents."""
+    digest = hashlib.sha256()
+    for path in sorted(p for pattern in PRETRAIN_SOURCES for p in ROOT.glob(pattern)):
+        digest.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:8]
+
+
 def pretrained_file(seed: int, epochs: int, algorithm: str = "ddpg") -> str:
-    """A pretrained agent's file in the cache (``train_pybullet.py --save`` writes the same)."""
-    return f"pretrain_seed{seed}_epochs{epochs}{'' if algorithm == 'ddpg' else '_' + algorithm}.pt"
+    """A pretrained agent's file in the cache (``train_pybullet.py --save`` writes the same), named by
+    the code that made it."""
+    algorithm = "" if algorithm == "ddpg" else "_" + algorithm
+    return f"pretrain_seed{seed}_epochs{epochs}{algorithm}_{code_fingerprint()}.pt"
 
 
 def pretrained(seed: int, epochs: int, cache: Path) -> tuple[Path, float]:
@@ -60,8 +78,9 @@ def pretrained(seed: int, epochs: int, cache: Path) -> tuple[Path, float]:
     if path.is_file():
         return path, 0.0
     params = stage_params("pretrain", [f"agent.seed={seed}", f"agent.epochs={epochs}"])
+    print(f"seed {seed}: no {path} made by this code; pretraining", file=sys.stderr)
     start = time.perf_counter()
-    result = train(env_factory(params), params.agent, progress=False)
+    result = train(env_factory(params), params.agent, progress=True)
     cache.mkdir(parents=True, exist_ok=True)
     result.agent.save(path, include_replay=True)
     return path, time.perf_counter() - start
