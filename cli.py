@@ -98,27 +98,30 @@ def train(
     """Train DDPG + HER on the lever task, printing each epoch's test success rate."""
     import dataclasses
     import functools
-    from pathlib import Path
 
     from envs import env_class
     from envs.randomization import DynamicsRandomization
     from envs.task import TaskConfig
     from lever_flow.agent.config import AgentConfig
-    from lever_flow.agent.train import Agent
+    from lever_flow.agent.train import Agent, CheckpointError
     from lever_flow.agent.train import train as run_training
 
     if randomize and backend is not Backend.mujoco:
         raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
-    if resume and not Path(checkpoint).is_file():
-        raise typer.BadParameter(f"no checkpoint at {checkpoint}", param_hint="--checkpoint")
     config = AgentConfig(epochs=epochs, seed=seed, algorithm=algorithm.value)
     if lr is not None:
-        config = dataclasses.replace(config, lr_actor=lr, lr_critic=lr)
+        try:
+            config = dataclasses.replace(config, lr_actor=lr, lr_critic=lr)
+        except ValueError as error:
+            raise typer.BadParameter(str(error), param_hint="--lr") from None
     task = TaskConfig(
         grasp_start_probability=config.grasp_start_probability,
         randomization=DynamicsRandomization(enabled=randomize),
     )
-    agent = Agent.load(checkpoint) if resume else None
+    try:
+        agent = Agent.load(checkpoint) if resume else None
+    except CheckpointError as error:
+        raise typer.BadParameter(str(error), param_hint="--checkpoint") from None
 
     def report(metrics, agent):
         agent.save(checkpoint, include_replay=True)  # with the buffer, --resume continues exactly

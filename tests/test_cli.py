@@ -4,6 +4,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+import torch
+
 BIN = Path(sys.executable).parent
 
 
@@ -46,10 +49,31 @@ def test_randomisation_outside_mujoco_is_refused_in_one_line():
     assert "needs --backend mujoco" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_train_resume_without_a_checkpoint_is_one_clear_line(tmp_path):
-    result = run("train", "--resume", "--checkpoint", str(tmp_path / "missing.pt"))
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (None, "no checkpoint at {path}"),
+        (b"not a checkpoint\n", "{path}: not a lever-flow checkpoint (UnpicklingError)"),
+        ({"weights": [1.0]}, "{path}: not a lever-flow checkpoint (it has no config, sizes, loss,"),
+    ],
+    ids=["missing", "another-file", "another-torch-file"],
+)
+def test_train_resume_from_what_is_not_a_checkpoint_is_one_clear_line(tmp_path, content, message):
+    path = tmp_path / "agent.pt"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    elif content is not None:
+        torch.save(content, path)
+    result = run("train", "--resume", "--checkpoint", str(path), "--epochs", "1")
+    assert result.returncode == 2, result.stderr
+    said = " ".join(result.stderr.replace("│", " ").split())  # typer wraps the message in a box
+    assert message.format(path=path) in said and "Traceback" not in result.stderr, result.stderr
+
+
+def test_a_learning_rate_that_is_not_positive_is_one_clear_line():
+    result = run("train", "--lr", "-3", "--epochs", "1")
     assert result.returncode == 2
-    assert "no checkpoint at" in result.stderr and "Traceback" not in result.stderr
+    assert "lr_actor=-3.0 must be positive" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_train_help_lists_its_options():

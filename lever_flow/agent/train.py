@@ -175,7 +175,7 @@ class Agent:
         """A new agent that starts from a checkpoint's networks, targets and normalisers, with fresh
         optimisers at ``config``'s learning rates, an empty replay buffer and its own counters; with
         ``config.upstream_replay_share`` it also draws on the checkpoint's replay."""
-        state = torch.load(path, weights_only=False)
+        state = read_checkpoint(path)
         agent = cls(config, *state["sizes"])
         agent._load_policy_and_critic(state)
         if config.upstream_replay_share > 0:
@@ -240,7 +240,7 @@ class Agent:
 
     @classmethod
     def load(cls, path: str | Path, config: AgentConfig | None = None) -> Agent:
-        state = torch.load(path, weights_only=False)
+        state = read_checkpoint(path)
         agent = cls(
             config
             or AgentConfig(**{**state["config"], "hidden_sizes": tuple(state["config"]["hidden_sizes"])}),
@@ -248,6 +248,27 @@ class Agent:
         )
         agent.load_state_dict(state)
         return agent
+
+
+class CheckpointError(ValueError):
+    """A file that is not a lever-flow checkpoint."""
+
+
+CHECKPOINT_KEYS = ("config", "sizes", "loss", "observation_normalizer", "goal_normalizer")
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The state ``Agent.save`` wrote to ``path``; a ``CheckpointError`` naming the file if it is not one."""
+    if not Path(path).is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, weights_only=False)
+    except Exception as error:  # the unpickler fails on other files with whatever it met first
+        raise CheckpointError(f"{path}: not a lever-flow checkpoint ({type(error).__name__})") from None
+    missing = [key for key in CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not a lever-flow checkpoint (it has no {', '.join(missing)})")
+    return state
 
 
 # --- factories ---------------------------------------------------------------------------------------
