@@ -399,16 +399,16 @@ def runs(
 
     tracking.configure(tracking_uri)
     experiments = [e.experiment_id for e in mlflow.search_experiments()]
-    if not experiments:
-        typer.echo("no workflow runs yet")
-        return
-    parents = mlflow.search_runs(
+    parents = experiments and mlflow.search_runs(
         experiments,
         filter_string=f"tags.`{tracking.tag('workflow')}` != ''",
         order_by=["attributes.start_time DESC"],
         max_results=limit,
         output_format="list",
     )
+    if not parents:  # an empty store, or one with only other tools' runs
+        typer.echo("no workflow runs yet")
+        return
     for parent in parents:
         when = datetime.datetime.fromtimestamp(parent.info.start_time / 1000).strftime("%Y-%m-%d %H:%M")
         tags = parent.data.tags
@@ -432,5 +432,19 @@ def runs(
             )
 
 
+def console_script() -> None:
+    """``lever-flow``: ``app``, with a tracking server that does not answer as one line (any command
+    that opens the store can meet one)."""
+    try:
+        app()
+    except Exception as error:
+        from lever_flow.tracking import TrackingError  # imports MLflow: only once something failed
+
+        if not isinstance(error, TrackingError):
+            raise
+        typer.echo(f"error: {error}", err=True)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    app()
+    console_script()

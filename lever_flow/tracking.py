@@ -6,12 +6,16 @@ import hashlib
 import json
 import os
 import subprocess
+import urllib.error
+import urllib.request
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 import mlflow
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; artefacts under ./mlruns
+SERVER_TIMEOUT_S = 5.0  # a tracking server that has not answered by then is not there
 TAG_PREFIX = "lever_flow."
 # metric names, one place (the workflow logs them, `lever-flow runs` reads them)
 METRIC_TRAIN_SUCCESS = "train/success_rate"
@@ -40,12 +44,35 @@ def tag(name: str) -> str:
     return TAG_PREFIX + name
 
 
+class TrackingError(Exception):
+    """The tracking store cannot be used: nothing answers at its URI."""
+
+
 def configure(tracking_uri: str | None = None) -> str:
-    """Point MLflow at ``tracking_uri``, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db."""
+    """Point MLflow at ``tracking_uri``, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db; an http(s)
+    URI must answer first (``TrackingError`` if not)."""
     uri = tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    if urlparse(uri).scheme in ("http", "https"):
+        check_server(uri)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # keep errors to one line
     mlflow.set_tracking_uri(uri)
     return uri
+
+
+def check_server(uri: str, timeout: float = SERVER_TIMEOUT_S) -> None:
+    """Fail at once when no MLflow server answers at ``uri`` (MLflow's client would retry for minutes) or
+    what answers is not one. A server that asks for a login is left to MLflow, which has the credentials."""
+    probe = uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1"
+    try:
+        urllib.request.urlopen(probe, timeout=timeout).close()
+    except urllib.error.HTTPError as error:
+        if error.code not in (401, 403):
+            raise TrackingError(
+                f"{uri} is not an MLflow tracking server (HTTP {error.code} from {probe})"
+            ) from None
+    except (urllib.error.URLError, OSError) as error:
+        reason = getattr(error, "reason", error)
+        raise TrackingError(f"no MLflow server answers at {uri} ({reason})") from None
 
 
 def experiment_id(name: str) -> str:

@@ -1,8 +1,11 @@
 """Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
 
+import contextlib
 import os
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -19,14 +22,14 @@ def clean_env() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
 
 
-def lever_flow(cwd: Path, *args: str):
+def lever_flow(cwd: Path, *args: str, timeout: float = 600):
     """The CLI as a user runs it, in ``cwd``, on the default store there."""
     return subprocess.run(
         [str(BIN / "lever-flow"), *args],
         cwd=cwd,
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=timeout,
         env=clean_env(),
     )
 
@@ -324,6 +327,53 @@ def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, m
     assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
 
 
+@pytest.fixture
+def not_mlflow():
+    """A web server on loopback that is not MLflow (it answers 404 to MLflow's API)."""
+    from servers import free_port
+
+    port = free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+            time.sleep(0.1)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+NO_SERVER = "error: no MLflow server answers at {uri} ("
+NOT_MLFLOW = "error: {uri} is not an MLflow tracking server (HTTP 404"
+
+
+@pytest.mark.parametrize(
+    ("command", "server", "message"),
+    [("runs", "nothing", NO_SERVER), ("runs", "not_mlflow", NOT_MLFLOW), ("run", "nothing", NO_SERVER)],
+    ids=["runs-nothing-there", "runs-not-mlflow", "run-nothing-there"],
+)
+def test_a_tracking_uri_where_no_mlflow_answers_is_one_line_at_once(
+    tmp_path, request, command, server, message
+):
+    from servers import free_port
+
+    uri = f"http://127.0.0.1:{free_port()}" if server == "nothing" else request.getfixturevalue(server)
+    args = ("run", str(SMOKE)) if command == "run" else ("runs",)
+    # a minute at most: MLflow's client alone retries a refused connection for minutes
+    result = lever_flow(tmp_path, *args, "--tracking-uri", uri, timeout=60)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert lines[0].startswith(message.format(uri=uri)), lines[0]
+    assert not list(tmp_path.iterdir())  # no local store made instead
+
+
 @pytest.mark.parametrize("workflow", [SMOKE, ROOT / "workflows" / "paper.yaml"], ids=["smoke", "paper"])
 def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, workflow):
     result = lever_flow(tmp_path, "run", str(workflow), "--dry-run")
@@ -427,6 +477,13 @@ def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(smoke):
         bad.stderr
     )
     assert len(runs_of(cwd)) == before
+
+
+def test_runs_says_there_are_none_in_a_store_with_only_another_tools_runs(tmp_path):
+    c = client(tmp_path)
+    c.set_terminated(c.create_run("0").info.run_id)  # e.g. a notebook's run in the Default experiment
+    result = lever_flow(tmp_path, "runs")
+    assert result.returncode == 0 and result.stdout.strip() == "no workflow runs yet", result.stdout
 
 
 def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
