@@ -312,6 +312,13 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             [],
             ":7: stages.d.params.episodes: episode 0: reset option goal=3 is outside [-1.0, 1.0] rad",
         ),
+        (
+            "name: x\nstages:\n  d:\n    kind: deploy\n    params: {episodes: [{goal: 0.3}, {goal: -0.3}]}\n"
+            "  e:\n    kind: explain\n    needs: [d]\n    params:\n      explained_episode: 2\n",
+            [],
+            ":10: stages.e.params.explained_episode: episode 2 is not among the 2 episodes (0-1) of deploy "
+            "stage 'd'",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, message):
@@ -452,6 +459,10 @@ def test_a_stage_reruns_inside_an_existing_workflow_run(smoke):
     for args, message in [
         (("stage", "finetune", "--run-id", "0123abcd"), "no workflow run '0123abcd'"),
         (("stage", "ghost", "--run-id", run_id), "no stage 'ghost'"),
+        (  # a refused override is named by the workflow run it was given for
+            ("stage", "explain", "--run-id", run_id, "-S", "explain.explained_episode=9"),
+            f"error: <workflow run {run_id}>/workflow.yaml:",
+        ),
         (("run", str(SMOKE), "--resume", "0123abcd"), "no workflow run '0123abcd'"),
     ]:
         bad = lever_flow(cwd, *args)

@@ -261,12 +261,16 @@ def workflow_of_run(run_id: str, overrides: tuple[str, ...] = (), tracking_uri: 
 
     tracking.configure(tracking_uri)
     _workflow_run(run_id)
+    shown = f"<workflow run {run_id}>/{WORKFLOW_ARTEFACT}"  # what messages should name
     with tempfile.TemporaryDirectory() as workdir:
         path = mlflow.artifacts.download_artifacts(
             run_id=run_id, artifact_path=WORKFLOW_ARTEFACT, dst_path=workdir
         )
-        loaded = load_workflow(path, overrides)
-    loaded.path = Path(f"<workflow run {run_id}>/{WORKFLOW_ARTEFACT}")  # what messages should name
+        try:
+            loaded = load_workflow(path, overrides)
+        except WorkflowError as error:  # an override it refuses: named by the run, not the download
+            raise WorkflowError(str(error).replace(str(path), shown)) from None
+    loaded.path = Path(shown)
     return loaded
 
 

@@ -115,4 +115,30 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
                 raise _error(path, lines, ("stages", name, "params"), error) from None
         else:
             params[name] = stage.params
+    _check_explained_episodes(path, lines, workflow, params)
     return LoadedWorkflow(path, workflow, params, document)
+
+
+def _check_explained_episodes(path: Path, lines: dict[Key, int], workflow: Workflow, params: dict) -> None:
+    """An explain stage's episodes must be among those its deploy stage runs: refused here, with the line,
+    rather than after the workflow's training."""
+    for name, stage in workflow.stages.items():
+        if stage.kind != "explain":
+            continue
+        explain = params[name]
+        for need in stage.needs:
+            if workflow.stages[need].kind != "deploy":
+                continue
+            count = len(params[need].episodes)
+            for key, episodes in (
+                ("explained_episode", [explain.explained_episode]),
+                ("background_episodes", explain.background_episodes or []),
+            ):
+                beyond = [i for i in episodes if i >= count]
+                if beyond:
+                    dotted = ("stages", name, "params", key)
+                    line = _line_of(lines, dotted)
+                    raise WorkflowError(
+                        f"{f'{path}:{line}' if line else path}: {'.'.join(dotted)}: episode {beyond[0]} is "
+                        f"not among the {count} episodes (0-{count - 1}) of deploy stage {need!r}"
+                    )
