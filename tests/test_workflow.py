@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import mlflow
 import pytest
 import yaml
 from mlflow.tracking import MlflowClient
@@ -264,6 +265,42 @@ def test_a_deploy_without_its_hardware_fails_in_one_line_and_leaves_no_run_runni
     assert lines[0].startswith("error: deploy: servo bus (U2D2): no serial port /dev/ttyNOTHERE")
     deploys = [r for r in runs_of(cwd) if r.data.tags.get("lever_flow.stage") == "deploy"]
     assert "FAILED" in {r.info.status for r in deploys} and "RUNNING" not in {r.info.status for r in deploys}
+
+
+@pytest.mark.parametrize("stop", ["ctrl-c", "hardware-fault"])
+def test_the_episodes_a_deploy_finished_before_it_stopped_are_logged_on_its_run(smoke, monkeypatch, stop):
+    from envs.hardware.errors import HardwareError
+    from lever_flow import tracking
+    from lever_flow.workflow import deploy_stage, engine
+    from lever_flow.workflow.kinds import Upstream
+    from lever_flow.workflow.loader import WorkflowError
+
+    error, raised = {
+        "ctrl-c": (KeyboardInterrupt(), KeyboardInterrupt),
+        "hardware-fault": (HardwareError("servo 12 (joint2) does not answer sync read"), WorkflowError),
+    }[stop]
+    cwd, run_id, _ = smoke
+    uri = f"sqlite:///{cwd / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    real, started = deploy_stage.run_episode, []
+
+    def stops_in_the_second_episode(*args, **kwargs):
+        started.append(True)
+        if len(started) == 2:
+            raise error
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(deploy_stage, "run_episode", stops_in_the_second_episode)
+    params = engine.workflow_of_run(run_id, (), uri).stage_params("deploy")
+    finetune = stages_of(cwd, run_id)["finetune"].info.run_id
+    tracking.configure(uri)
+    experiment = client(cwd).get_run(run_id).info.experiment_id
+    with pytest.raises(raised), mlflow.start_run(experiment_id=experiment) as run:
+        deploy_stage.run_deploy_stage(params, [Upstream("finetune", "train", finetune)])
+    logged = {a.path for a in client(cwd).list_artifacts(run.info.run_id, "episodes")}
+    assert "episodes/episode_0.npz" in logged and "episodes/episode_1.npz" not in logged, logged
+    assert "episodes/episodes.json" in logged  # the finished episode's summary, for review
+    assert client(cwd).get_run(run.info.run_id).info.status in ("FAILED", "KILLED")
 
 
 def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):

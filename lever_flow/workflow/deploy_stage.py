@@ -34,6 +34,7 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
     hardware = params.hardware
     episodes = [{"lever_position": hardware.lever_position, **options} for options in params.episodes]
     emulator = None
+    records: list[EpisodeRecord] = []
     try:
         if params.emulate:
             emulator = EmulatorProcess(hardware)
@@ -42,11 +43,16 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
             hardware, params.task, emulated=params.emulate, say=lambda line: print(line, flush=True)
         )
         try:
-            records = [run_episode(env, policy, options=options) for options in episodes]
+            for options in episodes:
+                records.append(run_episode(env, policy, options=options))
         finally:
             env.close()
-    except HardwareError as error:
-        raise WorkflowError(f"deploy: {error}") from None
+    except BaseException as error:
+        if records:  # a fault or Ctrl-C part-way: the episodes the arm finished stay reviewable
+            review.log_episodes(records, review.DEPLOY_EPISODES_DIR)
+        if isinstance(error, HardwareError):
+            raise WorkflowError(f"deploy: {error}") from None
+        raise
     finally:
         if emulator is not None:
             emulator.stop()
