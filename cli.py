@@ -399,12 +399,16 @@ def runs(
 
     tracking.configure(tracking_uri)
     experiments = [e.experiment_id for e in mlflow.search_experiments()]
-    parents = experiments and mlflow.search_runs(
-        experiments,
-        filter_string=f"tags.`{tracking.tag('workflow')}` != ''",
-        order_by=["attributes.start_time DESC"],
-        max_results=limit,
-        output_format="list",
+    parents = (
+        mlflow.search_runs(
+            experiments,
+            filter_string=f"tags.`{tracking.tag('workflow')}` != ''",
+            order_by=["attributes.start_time DESC"],
+            max_results=limit,
+            output_format="list",
+        )
+        if experiments
+        else []
     )
     if not parents:  # an empty store, or one with only other tools' runs
         typer.echo("no workflow runs yet")

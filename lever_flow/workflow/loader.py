@@ -70,11 +70,16 @@ def _override(document: dict, override: str) -> None:
         raise WorkflowError(f"override {override!r}: value is not valid YAML ({error})") from None
 
 
+def _where(path: Path, lines: dict[Key, int], key: Key) -> str:
+    """``path:line`` of ``key`` (or of its nearest enclosing key in the file), else ``path``."""
+    line = _line_of(lines, key)
+    return f"{path}:{line}" if line else str(path)
+
+
 def _error(path: Path, lines: dict[Key, int], prefix: Key, error: pydantic.ValidationError) -> WorkflowError:
     first = error.errors()[0]
     key = (*prefix, *(str(part) for part in first["loc"]))
-    line = _line_of(lines, key)
-    where = f"{path}:{line}" if line else str(path)
+    where = _where(path, lines, key)
     dotted = ".".join(key) or "(document)"
     message = first["msg"].removeprefix("Value error, ")
     if first["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
@@ -137,8 +142,7 @@ def _check_explained_episodes(path: Path, lines: dict[Key, int], workflow: Workf
                 beyond = [i for i in episodes if i >= count]
                 if beyond:
                     dotted = ("stages", name, "params", key)
-                    line = _line_of(lines, dotted)
                     raise WorkflowError(
-                        f"{f'{path}:{line}' if line else path}: {'.'.join(dotted)}: episode {beyond[0]} is "
-                        f"not among the {count} episodes (0-{count - 1}) of deploy stage {need!r}"
+                        f"{_where(path, lines, dotted)}: {'.'.join(dotted)}: episode {beyond[0]} is not "
+                        f"among the {count} episodes (0-{count - 1}) of deploy stage {need!r}"
                     )
