@@ -431,6 +431,29 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, workflow):
     assert not (tmp_path / "mlflow.db").exists()
 
 
+def test_the_paper_workflow_trains_with_the_papers_defaults():
+    # what benchmarks/train_pybullet.py measures (AgentConfig() in PyBullet) is the paper's pretrain stage,
+    # and its fine-tune changes only what the paper (and our replay share) says
+    import dataclasses
+
+    from envs.task import TaskConfig
+    from lever_flow.agent.config import AgentConfig, CollectorConfig
+    from lever_flow.workflow.loader import load_workflow
+
+    paper = load_workflow(ROOT / "workflows" / "paper.yaml")
+    pretrain, finetune = paper.stage_params("pretrain"), paper.stage_params("finetune")
+    assert (pretrain.backend, pretrain.agent, pretrain.task) == ("pybullet", AgentConfig(), TaskConfig())
+    assert pretrain.collector == CollectorConfig()
+    assert (pretrain.agent.epochs, pretrain.agent.episodes_per_epoch) == (50, 30)  # 1500 episodes
+    changed = {
+        f.name: getattr(finetune.agent, f.name)
+        for f in dataclasses.fields(AgentConfig)
+        if getattr(finetune.agent, f.name) != getattr(AgentConfig(), f.name)
+    }
+    assert changed == {"epochs": 10, "lr_actor": 8e-4, "lr_critic": 8e-4, "upstream_replay_share": 0.5}
+    assert finetune.backend == "mujoco" and finetune.task.randomization.enabled
+
+
 def _engine_in(tmp_path, monkeypatch):
     """The engine in-process on a temporary store, with a stage runner we can make fail."""
     from lever_flow.workflow import engine
