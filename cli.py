@@ -277,12 +277,15 @@ def ui(
         int, typer.Option(help="Server worker processes; one serves one person's browser and starts fastest.")
     ] = 1,
 ) -> None:
-    """Start the MLflow UI on the current store."""
+    """Start the MLflow UI on the current store (a tracking server serves its own: open its address)."""
     import os
 
     from lever_flow import tracking
 
     uri = tracking.configure(tracking_uri)
+    if tracking.is_server(uri):  # `mlflow ui` cannot serve a store behind a server
+        typer.echo(f"{uri} is an MLflow server, which serves its own UI: open {uri} in a browser")
+        return
     mlflow = os.path.join(os.path.dirname(sys.executable), "mlflow")
     typer.echo(f"MLflow UI for {uri} on http://127.0.0.1:{port}")
     os.execv(

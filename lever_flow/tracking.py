@@ -52,11 +52,16 @@ def configure(tracking_uri: str | None = None) -> str:
     """Point MLflow at ``tracking_uri``, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db; an http(s)
     URI must answer first (``TrackingError`` if not)."""
     uri = tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
-    if urlparse(uri).scheme in ("http", "https"):
+    if is_server(uri):
         check_server(uri)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # keep errors to one line
     mlflow.set_tracking_uri(uri)
     return uri
+
+
+def is_server(uri: str) -> bool:
+    """Whether ``uri`` is a tracking server's address rather than a store this process opens itself."""
+    return urlparse(uri).scheme in ("http", "https")
 
 
 def check_server(uri: str, timeout: float = SERVER_TIMEOUT_S) -> None:

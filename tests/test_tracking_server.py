@@ -113,3 +113,11 @@ def test_lineage_tags_link_each_stage_to_the_runs_it_used(smoke_on_server):
     assert tags["deploy"]["lever_flow.policy_from"] == ids["finetune"]
     assert tags["explain"]["lever_flow.upstream.deploy"] == ids["deploy"]
     assert all(t["mlflow.source.git.commit"] for t in tags.values())
+
+
+def test_ui_on_a_server_points_at_the_servers_own_ui(server, tmp_path):
+    url, _ = server
+    result = lever_flow(tmp_path, "ui", "--tracking-uri", url, timeout=60)
+    assert result.returncode == 0, result.stderr  # not `mlflow ui` on an http store, which cannot serve one
+    said = result.stdout.strip()
+    assert said == f"{url} is an MLflow server, which serves its own UI: open {url} in a browser"
