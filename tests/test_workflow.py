@@ -1,11 +1,8 @@
 """Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
 
-import contextlib
 import os
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import mlflow
@@ -372,23 +369,23 @@ def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, m
 
 
 @pytest.fixture
-def not_mlflow():
-    """A web server on loopback that is not MLflow (it answers 404 to MLflow's API)."""
-    from servers import free_port
+def not_mlflow(tmp_path_factory):
+    """A web server on loopback that is not MLflow: it serves a directory with only a ``health`` file, so
+    it answers ``wait_until_healthy`` and 404 to MLflow's API."""
+    from servers import free_port, wait_until_healthy
 
-    port = free_port()
+    served = tmp_path_factory.mktemp("not_mlflow")
+    (served / "health").write_text("OK")
+    url = f"http://127.0.0.1:{free_port()}"
     server = subprocess.Popen(
-        [sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1"],
+        [sys.executable, "-m", "http.server", url.rsplit(":", 1)[1], "--bind", "127.0.0.1"],
+        cwd=served,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
     try:
-        deadline = time.time() + 30
-        while time.time() < deadline:
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
-                break
-            time.sleep(0.1)
-        yield f"http://127.0.0.1:{port}"
+        wait_until_healthy(url, server, timeout=30)
+        yield url
     finally:
         server.terminate()
         server.wait(timeout=30)
