@@ -5,7 +5,9 @@
                                         [--collector multiprocess --workers 2] [--held-out-every 10]
 
 For each seed: success rate per epoch (10 deterministic test episodes), wall time, env steps/s and
-updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training).
+updates/s, then success on 100 held-out seeded episodes (half from a grasping start, as in training), and
+how the failures failed: ``reached`` is the share of episodes whose lever was within the threshold at some
+step, ``near`` the share that failed within twice the threshold.
 In the same run it measures the floor: a bare PyTorch update of the same networks on a batch of the same
 size (no TorchRL, no replay), timed after every epoch as one bare cycle (a cycle's physics, then its
 updates) so that machine drift hits it as it hits the run, and the bare physics of the same env steps: the
@@ -254,6 +256,8 @@ def main() -> None:
                 "held_out_success": held_out["success_rate"],
                 "held_out_success_home": held_out["success_rate_home"],
                 "held_out_success_grasp": held_out["success_rate_grasp"],
+                "held_out_reached": held_out["reached_rate"],
+                "held_out_near_miss": held_out["near_miss_rate"],
                 "held_out_final_error_median": round(held_out["final_error_median"], 4),
                 "wall_s": round(wall, 1),
                 "floor_s": round(floor_s, 1),
@@ -281,15 +285,16 @@ def main() -> None:
     median_ratio = float(np.median([r["wall_over_floor"] for r in runs]))
 
     header = (
-        f"{'seed':>4} {'held-out':>9} {'home':>5} {'grasp':>5} {'wall s':>7} {'floor s':>7} {'x floor':>7} "
-        f"{'steps/s':>8} {'updates/s':>9}"
+        f"{'seed':>4} {'held-out':>9} {'home':>5} {'grasp':>5} {'reached':>7} {'near':>5} {'wall s':>7} "
+        f"{'floor s':>7} {'x floor':>7} {'steps/s':>8} {'updates/s':>9}"
     )
     print(f"\n{header}  success per epoch (every 5th)")
     for r in runs:
         tests = " ".join(f"{s:.1f}" for s in r["success_per_epoch"][4::5])
         print(
             f"{r['seed']:>4} {r['held_out_success']:>9.2f} {r['held_out_success_home']:>5.2f} "
-            f"{r['held_out_success_grasp']:>5.2f} {r['wall_s']:>7.0f} {r['floor_s']:>7.0f} "
+            f"{r['held_out_success_grasp']:>5.2f} {r['held_out_reached']:>7.2f} "
+            f"{r['held_out_near_miss']:>5.2f} {r['wall_s']:>7.0f} {r['floor_s']:>7.0f} "
             f"{r['wall_over_floor']:>7.2f} {r['env_steps_per_s']:>8.0f} "
             f"{r['updates_per_s']:>9.1f}  {tests}"
         )

@@ -18,6 +18,9 @@ from envs.lever_env import LeverEnv
 from envs.task import ACTION_NAMES, START_KINDS, STATE_NAMES, handle_position
 
 LEVER_ANGLE = STATE_NAMES.index("lever_angle")
+# A failed episode that ends within this many thresholds of its goal is a near miss: the policy got the
+# lever there but not precisely enough, rather than going wrong.
+NEAR_MISS_THRESHOLDS = 2.0
 GOAL_ANGLE = STATE_NAMES.index("goal_angle")
 LEVER_BASE = slice(STATE_NAMES.index("lever_x"), STATE_NAMES.index("lever_z") + 1)
 EE_MINUS_LEVER = slice(STATE_NAMES.index("ee_minus_lever_x"), STATE_NAMES.index("ee_minus_lever_z") + 1)
@@ -49,6 +52,16 @@ class EpisodeRecord:
     def success(self) -> bool:
         """The task's success: within the threshold at the episode's last step."""
         return self.final_error < self.threshold
+
+    @property
+    def reached(self) -> bool:
+        """Whether the lever was within the threshold of its goal at any step (if not at the last)."""
+        return bool(np.any(self.errors < self.threshold))
+
+    @property
+    def near_miss(self) -> bool:
+        """A failure that ends within ``NEAR_MISS_THRESHOLDS`` thresholds of the goal."""
+        return not self.success and self.final_error < NEAR_MISS_THRESHOLDS * self.threshold
 
     @property
     def initial_conditions(self) -> dict[str, float]:
@@ -148,11 +161,15 @@ def run_episodes(env: LeverEnv, policy: torch.nn.Module, seeds: list[int]) -> li
 
 
 def summary(records: list[EpisodeRecord]) -> dict[str, float]:
-    """Success rate and final-error statistics over ``records``, and the success rate per start kind
-    (``success_rate_home``, ``success_rate_grasp``) of the kinds among them."""
+    """Success rate and final-error statistics over ``records``, how the failures failed (``reached_rate``:
+    within the threshold at some step; ``near_miss_rate``: failed within ``NEAR_MISS_THRESHOLDS`` of it),
+    and the success rate per start kind (``success_rate_home``, ``success_rate_grasp``) of the kinds among
+    them."""
     errors = np.array([r.final_error for r in records])
     out = {
         "success_rate": float(np.mean([r.success for r in records])),
+        "reached_rate": float(np.mean([r.reached for r in records])),
+        "near_miss_rate": float(np.mean([r.near_miss for r in records])),
         "final_error_mean": float(errors.mean()),
         "final_error_median": float(np.median(errors)),
         "final_error_max": float(errors.max()),

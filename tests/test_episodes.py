@@ -74,3 +74,33 @@ def test_a_record_round_trips_through_npz(records, tmp_path):
     records[1].save(tmp_path / "e.npz")
     loaded = EpisodeRecord.load(tmp_path / "e.npz")
     assert loaded.final_error == records[1].final_error and loaded.success == records[1].success
+
+
+def _record_with_errors(errors) -> EpisodeRecord:
+    """A record whose lever ends each step ``errors[t]`` rad from a goal of 0.3 rad."""
+    steps = len(errors)
+    states = np.zeros((steps, STATE_SIZE), dtype=np.float32)
+    states[:, 18], states[:, 19] = 0.3 + np.asarray(errors), 0.3
+    zeros = np.zeros((steps - 1, 4), dtype=np.float32)
+    return EpisodeRecord(states, zeros, zeros[:, 0], np.zeros((steps, 3)), np.arange(steps) * 0.05)
+
+
+def test_the_summary_tells_near_misses_and_goals_reached_then_lost_from_the_rest():
+    records = [
+        _record_with_errors([0.8, 0.3, 0.01]),  # success
+        _record_with_errors([0.8, 0.01, 0.04]),  # reached, then ended a near miss (< 2 x 0.025)
+        _record_with_errors([0.8, -0.02, -0.3]),  # reached, then lost
+        _record_with_errors([0.8, 0.5, -0.049]),  # never reached, a near miss
+        _record_with_errors([0.8, 0.5, 0.051]),  # neither
+    ]
+    assert [(r.success, r.reached, r.near_miss) for r in records] == [
+        (True, True, False),
+        (False, True, True),
+        (False, True, False),
+        (False, False, True),
+        (False, False, False),
+    ]
+    got = summary(records)
+    assert got["success_rate"] == pytest.approx(0.2)
+    assert got["reached_rate"] == pytest.approx(0.6)
+    assert got["near_miss_rate"] == pytest.approx(0.4)
