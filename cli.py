@@ -83,16 +83,31 @@ class Algorithm(StrEnum):
 @app.command()
 def train(
     backend: Annotated[Backend, typer.Option(help="Simulator to train in.")] = Backend.pybullet,
-    epochs: Annotated[int, typer.Option(min=1, help="Epochs of 30 episodes (the paper: 50).")] = 50,
-    seed: Annotated[int, typer.Option(help="Seed of networks, exploration and episodes.")] = 0,
-    algorithm: Annotated[Algorithm, typer.Option(help="DDPG as in the paper, or TD3.")] = Algorithm.ddpg,
+    epochs: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Epochs of 30 episodes in all (the paper: 50) [default: 50; with --resume, the "
+            "checkpoint's].",
+        ),
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option(help="Seed of networks, exploration and episodes [default: 0].")
+    ] = None,
+    algorithm: Annotated[
+        Algorithm | None, typer.Option(help="DDPG as in the paper, or TD3 [default: ddpg].")
+    ] = None,
     lr: Annotated[float | None, typer.Option(help="Actor and critic learning rate [default: 1e-3].")] = None,
     randomize: Annotated[bool, typer.Option(help="Dynamics randomisation (MuJoCo only).")] = False,
     checkpoint: Annotated[
         str, typer.Option(help="Where to write the checkpoint after every epoch.")
     ] = "agent.pt",
     resume: Annotated[
-        bool, typer.Option(help="Continue from --checkpoint instead of starting afresh.")
+        bool,
+        typer.Option(
+            help="Train --checkpoint on to --epochs in all, exactly as it was trained so far (its seed, "
+            "algorithm and learning rates; pass its --backend)."
+        ),
     ] = False,
 ) -> None:
     """Train DDPG + HER on the lever task, printing each epoch's test success rate."""
@@ -108,20 +123,44 @@ def train(
 
     if randomize and backend is not Backend.mujoco:
         raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
-    config = AgentConfig(epochs=epochs, seed=seed, algorithm=algorithm.value)
-    if lr is not None:
+    chosen = {
+        "seed": seed,
+        "algorithm": algorithm.value if algorithm else None,
+        "lr_actor": lr,
+        "lr_critic": lr,
+    }
+    chosen = {name: value for name, value in chosen.items() if value is not None}
+    options = {"seed": "--seed", "algorithm": "--algorithm", "lr_actor": "--lr", "lr_critic": "--lr"}
+    agent = None
+    if resume:
         try:
-            config = dataclasses.replace(config, lr_actor=lr, lr_critic=lr)
+            agent = Agent.load(checkpoint)
+        except CheckpointError as error:
+            raise typer.BadParameter(str(error), param_hint="--checkpoint") from None
+        for name, value in chosen.items():  # a resumed run goes on as it was trained
+            if value != getattr(agent.config, name):
+                raise typer.BadParameter(
+                    f"{checkpoint} was trained with {name}={getattr(agent.config, name)}; --resume trains "
+                    f"it on unchanged (leave {options[name]} out)",
+                    param_hint=options[name],
+                )
+        config = dataclasses.replace(agent.config, epochs=epochs or agent.config.epochs)
+        if agent.epoch >= config.epochs:
+            typer.echo(
+                f"{checkpoint} is at epoch {agent.epoch} of {config.epochs} already: nothing to train "
+                "(a larger --epochs trains it on)"
+            )
+            return
+        typer.echo(f"resuming {checkpoint} at epoch {agent.epoch} of {config.epochs}")
+    else:
+        try:
+            config = AgentConfig(**chosen, **({"epochs": epochs} if epochs else {}))
         except ValueError as error:
             raise typer.BadParameter(str(error), param_hint="--lr") from None
     task = TaskConfig(
         grasp_start_probability=config.grasp_start_probability,
         randomization=DynamicsRandomization(enabled=randomize),
     )
-    try:
-        agent = Agent.load(checkpoint) if resume else None
-    except CheckpointError as error:
-        raise typer.BadParameter(str(error), param_hint="--checkpoint") from None
 
     def report(metrics, agent):
         agent.save(checkpoint, include_replay=True)  # with the buffer, --resume continues exactly

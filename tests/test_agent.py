@@ -229,16 +229,27 @@ def test_a_checkpoint_resumes_training_exactly(tmp_path):
     straight = train(PointGoalEnv, config, progress=False)
     first = train(PointGoalEnv, dataclasses.replace(config, epochs=1), progress=False)
     first.agent.save(tmp_path / "checkpoint.pt", include_replay=True)
-    resumed = train(
-        PointGoalEnv,
-        dataclasses.replace(config, epochs=1),
-        agent=Agent.load(tmp_path / "checkpoint.pt"),
-        progress=False,
-    )
+    # the straight run's config trains the checkpoint on to its end: the second epoch, exactly
+    resumed = train(PointGoalEnv, config, agent=Agent.load(tmp_path / "checkpoint.pt"), progress=False)
+    assert [m.epoch for m in resumed.history] == [2]
     assert resumed.agent.epoch == 2 and resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)
     assert resumed.history[-1].success_rate == straight.history[-1].success_rate
+    resumed.agent.save(tmp_path / "checkpoint.pt")
+    assert Agent.load(tmp_path / "checkpoint.pt").config.epochs == 2  # what the run was trained to
+    # a run at its epochs already trains no further
+    done = train(PointGoalEnv, config, agent=Agent.load(tmp_path / "checkpoint.pt"), progress=False)
+    assert done.history == [] and done.agent.updates == straight.agent.updates
+
+
+def test_training_on_refuses_a_config_other_than_the_agents_beyond_epochs_and_threads(tmp_path):
+    agent = make_agent(PointGoalEnv(), TINY)
+    with pytest.raises(ValueError, match=r"seed=1: the agent was trained with seed=0"):
+        train(PointGoalEnv, dataclasses.replace(TINY, seed=1), agent=agent, progress=False)
+    with pytest.raises(ValueError, match=r"lr_actor=0.0008: the agent was trained with lr_actor=0.001"):
+        train(PointGoalEnv, dataclasses.replace(TINY, lr_actor=8e-4), agent=agent, progress=False)
+    assert agent.updates == 0 and agent.config == TINY
 
 
 def test_the_policy_artefact_maps_the_20_dim_state_and_exports():
@@ -289,7 +300,7 @@ def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_pat
         PointGoalEnv, one, agent=Agent.fine_tune_from(tmp_path / "pretrain.pt", one), progress=False
     )
     first.agent.save(tmp_path / "finetune.pt", include_replay=True)
-    resumed = train(PointGoalEnv, one, agent=Agent.load(tmp_path / "finetune.pt"), progress=False)
+    resumed = train(PointGoalEnv, config, agent=Agent.load(tmp_path / "finetune.pt"), progress=False)
     assert resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)

@@ -70,6 +70,30 @@ def test_train_resume_from_what_is_not_a_checkpoint_is_one_clear_line(tmp_path, 
     assert message.format(path=path) in said and "Traceback" not in result.stderr, result.stderr
 
 
+def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings(tmp_path):
+    from envs.pybullet_sim import LeverPyBulletEnv
+    from lever_flow.agent.config import AgentConfig
+    from lever_flow.agent.train import Agent, make_agent
+
+    path = tmp_path / "agent.pt"
+    env = LeverPyBulletEnv()
+    make_agent(env, AgentConfig(seed=3, epochs=1, algorithm="td3")).save(path)  # an untrained run of 1 epoch
+    env.close()
+    result = run("train", "--resume", "--checkpoint", str(path))
+    assert result.returncode == 0, result.stderr
+    assert f"resuming {path} at epoch 0 of 1" in result.stdout and "epoch   1" in result.stdout
+    trained = Agent.load(path)
+    assert trained.epoch == 1 and (trained.config.seed, trained.config.algorithm) == (3, "td3")
+    result = run("train", "--resume", "--checkpoint", str(path))  # finished: nothing more
+    assert result.returncode == 0 and f"{path} is at epoch 1 of 1 already: nothing to train" in result.stdout
+    assert Agent.load(path).updates == trained.updates
+    result = run("train", "--resume", "--checkpoint", str(path), "--seed", "1", "--epochs", "2")
+    said = " ".join(result.stderr.replace("│", " ").split())
+    assert result.returncode == 2, result.stderr
+    assert f"{path} was trained with seed=3; --resume trains it on unchanged" in said
+    assert "Traceback" not in result.stderr
+
+
 def test_a_learning_rate_that_is_not_positive_is_one_clear_line():
     result = run("train", "--lr", "-3", "--epochs", "1")
     assert result.returncode == 2

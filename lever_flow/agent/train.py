@@ -351,6 +351,20 @@ def evaluate(policy: GoalPolicy, envs: Sequence[gym.Env], seeds: list[int]) -> f
     return successes / len(seeds)
 
 
+# Settings a run may change between its checkpoints: how long it trains and on how many threads.
+RESUMABLE_CHANGES = ("epochs", "torch_threads")
+
+
+def check_resumable(trained: AgentConfig, config: AgentConfig) -> None:
+    """ValueError unless ``config`` trains on what ``trained`` made, changing only ``RESUMABLE_CHANGES``."""
+    for name, value in asdict(trained).items():
+        if name not in RESUMABLE_CHANGES and getattr(config, name) != value:
+            raise ValueError(
+                f"{name}={getattr(config, name)!r}: the agent was trained with {name}={value!r}; training "
+                f"on may change only {' and '.join(RESUMABLE_CHANGES)} (fine-tuning starts afresh from it)"
+            )
+
+
 # --- the loop ----------------------------------------------------------------------------------------
 
 
@@ -363,11 +377,15 @@ def train(
     on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train for ``config.epochs`` epochs: from scratch, from a fresh ``agent`` (fine-tuning, see
-    ``Agent.fine_tune_from``), or on from a loaded checkpoint (which resumes exactly: its counters seed the
-    episodes and its RNG states continue). ``collection`` says where episodes are collected (default: in
+    """Train until the agent has ``config.epochs`` epochs: from scratch, from a fresh ``agent`` (fine-tuning,
+    see ``Agent.fine_tune_from``), or on from a loaded checkpoint (which resumes exactly: its counters seed
+    the episodes and its RNG states continue, so the same ``config`` gives the run an interruption broke
+    off; a larger ``epochs`` trains it on). ``collection`` says where episodes are collected (default: in
     this process)."""
-    config = config or AgentConfig()
+    config = config or (agent.config if agent is not None else AgentConfig())
+    if agent is not None:
+        check_resumable(agent.config, config)
+        agent.config = config  # its checkpoints record the run's epochs
     torch.set_num_threads(config.torch_threads)
     test_envs = [make_env() for _ in range(config.test_episodes)]
     test_env = test_envs[0]  # also tells the agent the env's sizes and reward
@@ -395,10 +413,11 @@ def train(
     torch.set_rng_state(rng)
     reward_fn = reward_fn_of(test_env)
     result = TrainResult(agent)
-    bar = tqdm(total=config.epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
+    epochs = max(0, config.epochs - agent.epoch)
+    bar = tqdm(total=epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
     last_success, collect_total, first_step = 0.0, 0.0, agent.env_steps  # for the progress bar
 
-    for _ in range(config.epochs):
+    for _ in range(epochs):
         epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
         losses = []
         for _ in range(config.cycles_per_epoch):
