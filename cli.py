@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from enum import StrEnum
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -123,6 +124,10 @@ def train(
 
     if randomize and backend is not Backend.mujoco:
         raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
+    target = Path(checkpoint)
+    if target.is_dir() or not target.parent.is_dir():  # found now, not when the first epoch is saved
+        problem = "is a directory" if target.is_dir() else f"its directory {target.parent} does not exist"
+        raise typer.BadParameter(f"{checkpoint}: {problem}", param_hint="--checkpoint")
     chosen = {
         "seed": seed,
         "algorithm": algorithm.value if algorithm else None,

@@ -2,6 +2,7 @@
 policy artefact exports, and a checkpoint resumes training exactly."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -241,6 +242,22 @@ def test_a_checkpoint_resumes_training_exactly(tmp_path):
     # a run at its epochs already trains no further
     done = train(PointGoalEnv, config, agent=Agent.load(tmp_path / "checkpoint.pt"), progress=False)
     assert done.history == [] and done.agent.updates == straight.agent.updates
+
+
+def test_a_save_interrupted_while_writing_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+    agent = make_agent(PointGoalEnv(), TINY)
+    agent.save(tmp_path / "agent.pt")
+    agent.epoch = 7
+
+    def interrupted(state, path):
+        Path(path).write_bytes(b"half a checkpoint")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        agent.save(tmp_path / "agent.pt")
+    assert Agent.load(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
+    assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]  # and nothing half-written beside it
 
 
 def test_training_on_refuses_a_config_other_than_the_agents_beyond_epochs_and_threads(tmp_path):

@@ -94,6 +94,20 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.parametrize("where", ["missing-directory", "a-directory"])
+def test_a_checkpoint_path_that_cannot_be_written_is_refused_before_training(tmp_path, where):
+    checkpoint = tmp_path / "runs" / "agent.pt" if where == "missing-directory" else tmp_path
+    result = run("train", "--checkpoint", str(checkpoint), "--epochs", "1")
+    said = " ".join(result.stderr.replace("│", " ").split())
+    problem = (
+        f"its directory {tmp_path / 'runs'} does not exist"
+        if where == "missing-directory"
+        else "is a directory"
+    )
+    assert result.returncode == 2 and f"{checkpoint}: {problem}" in said, result.stderr
+    assert "epoch" not in result.stdout and "Traceback" not in result.stderr
+
+
 def test_a_learning_rate_that_is_not_positive_is_one_clear_line():
     result = run("train", "--lr", "-3", "--epochs", "1")
     assert result.returncode == 2

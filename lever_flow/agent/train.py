@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import os
 import random
 import time
 from collections.abc import Callable, Sequence
@@ -236,7 +237,14 @@ class Agent:
         self.upstream_episodes = state.get("upstream_replay")
 
     def save(self, path: str | Path, include_replay: bool = False) -> None:
-        torch.save(self.state_dict(include_replay), path)
+        """Write the checkpoint whole or not at all: a Ctrl-C while writing leaves the previous one."""
+        path = Path(path)
+        partial = path.with_name(f".{path.name}.partial")
+        try:
+            torch.save(self.state_dict(include_replay), partial)
+            os.replace(partial, path)
+        finally:
+            partial.unlink(missing_ok=True)
 
     @classmethod
     def load(cls, path: str | Path, config: AgentConfig | None = None) -> Agent:
