@@ -167,17 +167,35 @@ def train(
         randomization=DynamicsRandomization(enabled=randomize),
     )
 
+    saved_epoch = agent.epoch if agent is not None else None  # what the checkpoint holds
+
     def report(metrics, agent):
+        nonlocal saved_epoch
         agent.save(checkpoint, include_replay=True)  # with the buffer, --resume continues exactly
+        saved_epoch = metrics.epoch
         typer.echo(
             f"epoch {metrics.epoch:>3}  success {metrics.success_rate:.2f}  "
             f"critic {metrics.critic_loss:.4f}  q {metrics.q_mean:+.2f}  "
             f"{metrics.env_steps_per_s:.0f} steps/s  {metrics.updates_per_s:.0f} updates/s"
         )
 
-    result = run_training(
-        functools.partial(env_class(backend.value), task), config, agent=agent, on_epoch=report
-    )
+    try:
+        result = run_training(
+            functools.partial(env_class(backend.value), task), config, agent=agent, on_epoch=report
+        )
+    except KeyboardInterrupt:
+        if saved_epoch is None:
+            typer.echo("interrupted before the first epoch ended: no checkpoint written", err=True)
+        else:
+            same_simulator = (f" --backend {backend.value}" if backend is not Backend.pybullet else "") + (
+                " --randomize" if randomize else ""
+            )
+            typer.echo(
+                f"interrupted: {checkpoint} holds epoch {saved_epoch} of {config.epochs}; "
+                f"`lever-flow train --resume --checkpoint {checkpoint}{same_simulator}` finishes the run",
+                err=True,
+            )
+        raise typer.Exit(130) from None
     typer.echo(f"final test success {result.success_rate:.2f}; checkpoint {checkpoint}")
 
 

@@ -1,7 +1,9 @@
 """The console script, run as a user runs it."""
 
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -106,6 +108,27 @@ def test_a_checkpoint_path_that_cannot_be_written_is_refused_before_training(tmp
     )
     assert result.returncode == 2 and f"{checkpoint}: {problem}" in said, result.stderr
     assert "epoch" not in result.stdout and "Traceback" not in result.stderr
+
+
+def test_ctrl_c_in_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish(tmp_path):
+    from lever_flow.agent.train import Agent
+
+    path = tmp_path / "agent.pt"
+    train = subprocess.Popen(
+        [str(BIN / "lever-flow"), "train", "--epochs", "3", "--checkpoint", str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's Ctrl-C
+    )
+    deadline = time.monotonic() + 120
+    while not path.exists() and time.monotonic() < deadline and train.poll() is None:
+        time.sleep(0.2)
+    train.send_signal(signal.SIGINT)  # in the second epoch
+    out, err = train.communicate(timeout=60)
+    assert train.returncode == 130 and "Traceback" not in err, err
+    assert f"interrupted: {path} holds epoch 1 of 3; `lever-flow train --resume --checkpoint {path}`" in err
+    assert Agent.load(path).epoch == 1
 
 
 def test_a_learning_rate_that_is_not_positive_is_one_clear_line():
