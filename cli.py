@@ -119,8 +119,6 @@ def train(
     from envs.randomization import DynamicsRandomization
     from envs.task import TaskConfig
     from lever_flow.agent.config import AgentConfig
-    from lever_flow.agent.train import Agent, CheckpointError
-    from lever_flow.agent.train import train as run_training
 
     if randomize and backend is not Backend.mujoco:
         raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
@@ -136,6 +134,15 @@ def train(
     }
     chosen = {name: value for name, value in chosen.items() if value is not None}
     options = {"seed": "--seed", "algorithm": "--algorithm", "lr_actor": "--lr", "lr_critic": "--lr"}
+    if not resume:
+        try:
+            config = AgentConfig(**chosen, **({"epochs": epochs} if epochs else {}))
+        except ValueError as error:
+            raise typer.BadParameter(str(error), param_hint="--lr") from None
+    # the agent imports torch and TorchRL (seconds): only once the options are known to be good
+    from lever_flow.agent.train import Agent, CheckpointError
+    from lever_flow.agent.train import train as run_training
+
     agent = None
     if resume:
         try:
@@ -157,11 +164,6 @@ def train(
             )
             return
         typer.echo(f"resuming {checkpoint} at epoch {agent.epoch} of {config.epochs}")
-    else:
-        try:
-            config = AgentConfig(**chosen, **({"epochs": epochs} if epochs else {}))
-        except ValueError as error:
-            raise typer.BadParameter(str(error), param_hint="--lr") from None
     task = TaskConfig(
         grasp_start_probability=config.grasp_start_probability,
         randomization=DynamicsRandomization(enabled=randomize),
