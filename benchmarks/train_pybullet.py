@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from transfer import pretrained_file
+from transfer import positive, pretrained_file
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
@@ -203,14 +203,14 @@ class HeldOutCurve:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=positive, default=3)
     parser.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed, first-seed + 1, ...")
-    parser.add_argument("--epochs", type=int, default=AgentConfig.epochs)
-    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--epochs", type=positive, default=AgentConfig.epochs)
+    parser.add_argument("--eval-episodes", type=positive, default=100)
     parser.add_argument("--algorithm", choices=("ddpg", "td3"), default=AgentConfig.algorithm)
     parser.add_argument("--collector", choices=COLLECTOR_BACKENDS, default=CollectorConfig.backend)
     parser.add_argument("--workers", type=int, default=CollectorConfig.workers, help="collector workers")
-    parser.add_argument("--torch-threads", type=int, default=AgentConfig.torch_threads)
+    parser.add_argument("--torch-threads", type=positive, default=AgentConfig.torch_threads)
     parser.add_argument("--held-out-every", type=int, default=0, help="epochs (0: only after the last)")
     parser.add_argument(
         "--save",

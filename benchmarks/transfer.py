@@ -65,6 +65,17 @@ def code_fingerprint() -> str:
     return digest.hexdigest()[:8]
 
 
+def positive(text: str) -> int:
+    """An argparse type: a whole number of at least 1 (0 seeds or epochs would measure nothing)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of at least 1")
+    return value
+
+
 def pretrained_file(seed: int, epochs: int, algorithm: str = "ddpg") -> str:
     """A pretrained agent's file in the cache (``train_pybullet.py --save`` writes the same), named by
     the code that made it."""
@@ -98,10 +109,10 @@ def held_out(agent: Agent, finetune: TrainParams, episodes: int) -> dict[str, di
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--pretrain-epochs", type=int, default=50, help="of 30 episodes (the paper: 50)")
-    parser.add_argument("--finetune-epochs", type=int, default=None, help="[default: paper.yaml's, 10]")
-    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--seeds", type=positive, default=3)
+    parser.add_argument("--pretrain-epochs", type=positive, default=50, help="of 30 episodes (the paper: 50)")
+    parser.add_argument("--finetune-epochs", type=positive, default=None, help="[default: paper.yaml's, 10]")
+    parser.add_argument("--eval-episodes", type=positive, default=100)
     parser.add_argument("--cache", type=Path, default=Path("benchmarks/.cache/transfer"))
     args = parser.parse_args()
 
