@@ -7,7 +7,8 @@ The policy has the paper's network sizes (actor 20-256-256-256-4, normalisers in
 weights; five MuJoCo episodes of it give the states: four are the background (400 states), the first is
 explained, as in the explain stage. DeepExplainer is timed at each of ``--threads`` torch threads (the
 stage uses ``ExplainParams.torch_threads``). Times are wall clock, medians over rounds; the first
-PermutationExplainer call also compiles shap's numba kernels once per process, reported apart.
+PermutationExplainer call is reported apart (it compiled shap's numba kernels, ~6 s, until lever_flow.explain
+imported shap with them as plain Python).
 Target (issue #8): DeepExplainer under 10 s. Prints a table and a final JSON line.
 """
 
@@ -103,7 +104,7 @@ def main() -> None:
         print(f"{label:<44} {seconds:>8.2f} {deep.additivity_error:>17.2e}")
     label = f"PermutationExplainer, {args.max_evals} evals x {args.background_samples} bg"
     print(f"{label:<44} {result['permutation_s']:>8.2f} {perm.additivity_error:>17.2e}")
-    print(f"{'  + numba compile, first call per process':<44} {compile_s:>8.2f}")
+    print(f"{'  + its first call in a process':<44} {compile_s:>8.2f}")
     print(f"importance-ranking agreement, min over actions: {result['importance_spearman_min']:.3f}")
     verdict = "met" if result["deep_meets_target"] else "NOT met"
     stage = f"the stage's {defaults.torch_threads} thread(s)"

@@ -12,8 +12,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import get_args
 
+import numba
 import numpy as np
-import shap
 import torch
 from scipy.stats import spearmanr
 from torch import nn
@@ -21,6 +21,15 @@ from torch import nn
 from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.agent.networks import StatePolicy
 from lever_flow.workflow.schema import Masker
+
+# shap's numba kernels compile for ~6 s in every process that explains, and at our sizes (a 100-step episode,
+# 20 features, 400 background states) they run no faster compiled (benchmarks/explain_speed.py): shap is
+# imported with them as plain Python. Only its own functions are made so; numba is left as it was.
+_jit_disabled, numba.config.DISABLE_JIT = numba.config.DISABLE_JIT, True
+try:
+    import shap
+finally:
+    numba.config.DISABLE_JIT = _jit_disabled
 
 DEEP = "deep"  # DeepExplainer (DeepLIFT rescale on a reference distribution), the paper's estimator
 PERMUTATION = "permutation"  # shap's model-agnostic PermutationExplainer, interventional Shapley values

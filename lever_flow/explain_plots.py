@@ -11,9 +11,8 @@ matplotlib.use("Agg")  # files only, no display
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import shap  # noqa: E402
 
-from lever_flow.explain import Attributions  # noqa: E402
+from lever_flow.explain import Attributions, shap  # noqa: E402  (shap as explain imports it)
 
 RED, BLUE = plt.get_cmap("Reds"), plt.get_cmap("Blues")
 

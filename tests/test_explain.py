@@ -36,6 +36,21 @@ def _states(n: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).normal(size=(n, STATE_SIZE)).astype(np.float32)
 
 
+def test_shaps_kernels_run_as_plain_python_and_numba_is_left_as_it_was():
+    check = """
+import sys
+import numba
+from numba.core.registry import CPUDispatcher
+from lever_flow import explain_plots
+jitted = [f"{n}.{k}" for n, m in list(sys.modules.items()) if n.startswith("shap") and m
+          for k, v in vars(m).items() if isinstance(v, CPUDispatcher)]
+users = numba.njit(lambda x: x + 1)
+print(len(jitted), numba.config.DISABLE_JIT, isinstance(users, CPUDispatcher), users(1))
+"""
+    out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["0", "0", "True", "2"]  # no shap kernel to compile, the user's compiled
+
+
 def test_a_linear_policy_gets_its_exact_shapley_values_from_both_estimators():
     torch.manual_seed(0)
     linear = torch.nn.Linear(STATE_SIZE, 4)
