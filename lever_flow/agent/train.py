@@ -394,6 +394,8 @@ def train(
     if agent is not None:
         check_resumable(agent.config, config)
         agent.config = config  # its checkpoints record the run's epochs
+        if agent.epoch >= config.epochs:  # trained to its end already
+            return TrainResult(agent)
     torch.set_num_threads(config.torch_threads)
     test_envs = [make_env() for _ in range(config.test_episodes)]
     test_env = test_envs[0]  # also tells the agent the env's sizes and reward
@@ -421,7 +423,7 @@ def train(
     torch.set_rng_state(rng)
     reward_fn = reward_fn_of(test_env)
     result = TrainResult(agent)
-    epochs = max(0, config.epochs - agent.epoch)
+    epochs = config.epochs - agent.epoch
     bar = tqdm(total=epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
     last_success, collect_total, first_step = 0.0, 0.0, agent.env_steps  # for the progress bar
 
