@@ -16,6 +16,11 @@ def run(*args):
     return subprocess.run([str(BIN / "lever-flow"), *args], capture_output=True, text=True, timeout=300)
 
 
+def unboxed(stderr: str) -> str:
+    """An error as one line: typer wraps the message in a box."""
+    return " ".join(stderr.replace("│", " ").split())
+
+
 def test_help_lists_the_commands():
     result = run("--help")
     assert result.returncode == 0
@@ -68,7 +73,7 @@ def test_train_resume_from_what_is_not_a_checkpoint_is_one_clear_line(tmp_path, 
         torch.save(content, path)
     result = run("train", "--resume", "--checkpoint", str(path), "--epochs", "1")
     assert result.returncode == 2, result.stderr
-    said = " ".join(result.stderr.replace("│", " ").split())  # typer wraps the message in a box
+    said = unboxed(result.stderr)
     assert message.format(path=path) in said and "Traceback" not in result.stderr, result.stderr
 
 
@@ -90,7 +95,7 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
     assert result.returncode == 0 and f"{path} is at epoch 1 of 1 already: nothing to train" in result.stdout
     assert Agent.load(path).updates == trained.updates
     result = run("train", "--resume", "--checkpoint", str(path), "--seed", "1", "--epochs", "2")
-    said = " ".join(result.stderr.replace("│", " ").split())
+    said = unboxed(result.stderr)
     assert result.returncode == 2, result.stderr
     assert f"{path} was trained with seed=3; --resume trains it on unchanged" in said
     assert "Traceback" not in result.stderr
@@ -100,7 +105,7 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
 def test_a_checkpoint_path_that_cannot_be_written_is_refused_before_training(tmp_path, where):
     checkpoint = tmp_path / "runs" / "agent.pt" if where == "missing-directory" else tmp_path
     result = run("train", "--checkpoint", str(checkpoint), "--epochs", "1")
-    said = " ".join(result.stderr.replace("│", " ").split())
+    said = unboxed(result.stderr)
     problem = (
         f"its directory {tmp_path / 'runs'} does not exist"
         if where == "missing-directory"
