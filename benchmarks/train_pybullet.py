@@ -254,6 +254,10 @@ def main() -> None:
                 "success_per_epoch": [m.success_rate for m in history],
                 "held_out_success_per_epoch": curve.success,
                 "held_out_success": held_out["success_rate"],
+                "held_out_success_ci95": [
+                    round(held_out["success_rate_ci95_low"], 3),
+                    round(held_out["success_rate_ci95_high"], 3),
+                ],
                 "held_out_success_home": held_out["success_rate_home"],
                 "held_out_success_grasp": held_out["success_rate_grasp"],
                 "held_out_reached": held_out["reached_rate"],
@@ -276,8 +280,9 @@ def main() -> None:
             }
         )
         print(
-            f"seed {seed}: held-out success {held_out['success_rate']:.2f}, {wall:.0f} s "
-            f"({wall / floor_s:.2f} x floor)",
+            f"seed {seed}: held-out success {held_out['success_rate']:.2f} (95 % interval "
+            f"{held_out['success_rate_ci95_low']:.2f}-{held_out['success_rate_ci95_high']:.2f}), "
+            f"{wall:.0f} s ({wall / floor_s:.2f} x floor)",
             flush=True,
         )
 

@@ -160,14 +160,27 @@ def run_episodes(env: LeverEnv, policy: torch.nn.Module, seeds: list[int]) -> li
     return [run_episode(env, policy, seed=seed) for seed in seeds]
 
 
+def wilson_interval(successes: int, trials: int) -> tuple[float, float]:
+    """Where a success rate measured as ``successes`` in ``trials`` episodes lies, 95 % (Wilson score
+    interval: unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or 1)."""
+    from scipy.stats import binomtest  # ~0.3 s to import: only when summarising
+
+    interval = binomtest(successes, trials).proportion_ci(confidence_level=0.95, method="wilson")
+    return float(interval.low), float(interval.high)
+
+
 def summary(records: list[EpisodeRecord]) -> dict[str, float]:
-    """Success rate and final-error statistics over ``records``, how the failures failed (``reached_rate``:
-    within the threshold at some step; ``near_miss_rate``: failed within ``NEAR_MISS_THRESHOLDS`` of it),
-    and the success rate per start kind (``success_rate_home``, ``success_rate_grasp``) of the kinds among
-    them."""
+    """Success rate (with its 95 % interval, ``success_rate_ci95_low`` / ``_high``: 100 episodes measure
+    it to about ±0.08) and final-error statistics over ``records``, how the failures failed
+    (``reached_rate``: within the threshold at some step; ``near_miss_rate``: failed within
+    ``NEAR_MISS_THRESHOLDS`` of it), and the success rate per start kind (``success_rate_home``,
+    ``success_rate_grasp``) of the kinds among them."""
     errors = np.array([r.final_error for r in records])
+    low, high = wilson_interval(sum(r.success for r in records), len(records))
     out = {
         "success_rate": float(np.mean([r.success for r in records])),
+        "success_rate_ci95_low": low,
+        "success_rate_ci95_high": high,
         "reached_rate": float(np.mean([r.reached for r in records])),
         "near_miss_rate": float(np.mean([r.near_miss for r in records])),
         "final_error_mean": float(errors.mean()),

@@ -7,7 +7,7 @@ import torch
 
 from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.task import PAPER_TEST_EPISODES, STATE_SIZE, TaskConfig
-from lever_flow.episodes import EpisodeRecord, run_episode, summary
+from lever_flow.episodes import EpisodeRecord, run_episode, summary, wilson_interval
 from lever_flow.review import TEST_EPISODES_DIR, load_episodes, log_episodes
 
 
@@ -104,3 +104,13 @@ def test_the_summary_tells_near_misses_and_goals_reached_then_lost_from_the_rest
     assert got["success_rate"] == pytest.approx(0.2)
     assert got["reached_rate"] == pytest.approx(0.6)
     assert got["near_miss_rate"] == pytest.approx(0.4)
+    assert (got["success_rate_ci95_low"], got["success_rate_ci95_high"]) == wilson_interval(1, 5)
+
+
+@pytest.mark.parametrize(
+    "successes, trials, low, high",
+    [(0, 10, 0.0, 0.2775), (10, 10, 0.7225, 1.0), (82, 100, 0.7333, 0.8830), (50, 100, 0.4038, 0.5962)],
+)
+def test_the_success_interval_is_wilsons(successes, trials, low, high):
+    """Published 95 % Wilson intervals; at 0 and 1 the interval is not empty, as a normal one would be."""
+    assert wilson_interval(successes, trials) == pytest.approx((low, high), abs=1e-4)
