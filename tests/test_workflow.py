@@ -341,6 +341,12 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
         ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
         (
+            "name: x\nstages:\n  a:\n    kind: train\n    params: 3\n",
+            ["a.agent.seed=1"],
+            ":5: stages.a.params: Input should be a valid dictionary (got 3)",
+        ),
+        ("name: x\nstages: [a, b]\n", ["a.b=1"], ":2: stages: Input should be a valid dictionary"),
+        (
             "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    params:\n"
             "      episodes: [{goal: 3}]\n",
             [],
@@ -366,6 +372,16 @@ def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, m
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in result.stderr, result.stderr
     assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
+
+
+def test_an_empty_params_is_no_params_and_an_override_applies(tmp_path):
+    from lever_flow.agent.config import AgentConfig
+    from lever_flow.workflow.loader import load_workflow
+
+    workflow = tmp_path / "empty.yaml"
+    workflow.write_text("name: x\nstages:\n  a:\n    kind: train\n    params:\n")
+    assert load_workflow(workflow).stage_params("a").agent == AgentConfig()
+    assert load_workflow(workflow, ["a.agent.seed=1"]).stage_params("a").agent.seed == 1
 
 
 @pytest.fixture

@@ -50,16 +50,20 @@ def _line_of(lines: dict[Key, int], key: Key) -> int | None:
 
 
 def _override(document: dict, override: str) -> None:
-    """``STAGE.key.path=value`` sets ``stages.STAGE.params.key.path``; the value is read as YAML."""
+    """``STAGE.key.path=value`` sets ``stages.STAGE.params.key.path`` in a document whose structure has been
+    validated; the value is read as YAML."""
     if "=" not in override:
         raise WorkflowError(f"override {override!r}: expected STAGE.key.path=value")
     path, raw = override.split("=", 1)
     keys = path.strip().split(".")
-    stages = document.get("stages") or {}
+    stages = document["stages"]
     if len(keys) < 2 or keys[0] not in stages:
         known = ", ".join(stages) or "none"
         raise WorkflowError(f"override {override!r}: {keys[0]!r} is not a stage (stages: {known})")
-    target = stages[keys[0]].setdefault("params", {})
+    stage = stages[keys[0]]
+    if stage.get("params") is None:  # an empty ``params:``
+        stage["params"] = {}
+    target = stage["params"]
     for key in keys[1:-1]:
         target = target.setdefault(key, {})
         if not isinstance(target, dict):
@@ -89,6 +93,13 @@ def _error(path: Path, lines: dict[Key, int], prefix: Key, error: pydantic.Valid
     return WorkflowError(f"{where}: {dotted}: {message}")
 
 
+def _validated(path: Path, lines: dict[Key, int], document: dict) -> Workflow:
+    try:
+        return Workflow.model_validate(document)
+    except pydantic.ValidationError as error:
+        raise _error(path, lines, (), error) from None
+
+
 def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> LoadedWorkflow:
     path = Path(path)
     try:
@@ -104,12 +115,11 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         raise WorkflowError(f"{where}: not valid YAML: {getattr(error, 'problem', error)}") from None
     if not isinstance(document, dict):
         raise WorkflowError(f"{path}: a workflow is a mapping with 'name' and 'stages'")
+    workflow = _validated(path, lines, document)  # the file's own structure: overrides only set params
     for override in overrides:
         _override(document, override)
-    try:
-        workflow = Workflow.model_validate(document)
-    except pydantic.ValidationError as error:
-        raise _error(path, lines, (), error) from None
+    if overrides:
+        workflow = _validated(path, lines, document)
     params: dict[str, Any] = {}
     for name, stage in workflow.stages.items():
         kind = KINDS.get(stage.kind)

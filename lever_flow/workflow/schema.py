@@ -116,6 +116,11 @@ class Stage(BaseModel):
     needs: list[str] = []
     params: dict[str, Any] = {}
 
+    @field_validator("params", mode="before")
+    @classmethod
+    def _empty_is_none(cls, params: Any) -> Any:
+        return {} if params is None else params  # an empty ``params:`` in YAML
+
 
 class Workflow(BaseModel):
     model_config = ConfigDict(extra="forbid")
