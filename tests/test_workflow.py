@@ -347,6 +347,36 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         ),
         ("name: x\nstages: [a, b]\n", ["a.b=1"], ":2: stages: Input should be a valid dictionary"),
         (
+            "name: x\nstages:\n  a: {kind: train}\n",
+            ["a.agent.seed=[1"],
+            "error: override 'a.agent.seed=[1': value is not valid YAML (expected ',' or ']', but got",
+        ),
+        (
+            "name: x\nstages:\n  a: {kind: train}\n",
+            ["a=1"],
+            "a key inside a stage's params (e.g. a.agent.seed=1)",
+        ),
+        (  # what an override sets is named by the override, not by a line of the file
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {epochs: 1}\n",
+            ["a.agent.sed=1"],
+            "error: -S a.agent.sed=1: stages.a.params.agent.sed: unknown key",
+        ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {epochs: 1}\n",
+            ["a.agent.test_episodes=0"],
+            "bad.yaml:6 with -S a.agent.test_episodes=0: stages.a.params.agent: test_episodes=0 must be",
+        ),
+        (
+            "name: x\nstages:\n  a: {kind: train}\n",
+            ["a.collector.workers=3", "a.collector.backend=ray"],
+            "error: -S a.collector.workers=3, -S a.collector.backend=ray: stages.a.params.collector: ",
+        ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: 3\n",
+            ["a.agent.seed=1"],
+            ":6: stages.a.params.agent: not a group of parameters (got 3), so override 'a.agent.seed=1'",
+        ),
+        (
             "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    params:\n"
             "      episodes: [{goal: 3}]\n",
             [],
@@ -532,9 +562,9 @@ def test_a_stage_reruns_inside_an_existing_workflow_run(smoke):
     for args, message in [
         (("stage", "finetune", "--run-id", "0123abcd"), "no workflow run '0123abcd'"),
         (("stage", "ghost", "--run-id", run_id), "no stage 'ghost'"),
-        (  # a refused override is named by the workflow run it was given for
+        (  # a refused override is named as such, not by a line of the workflow run's file
             ("stage", "explain", "--run-id", run_id, "-S", "explain.explained_episode=9"),
-            f"error: <workflow run {run_id}>/workflow.yaml:",
+            "error: -S explain.explained_episode=9: stages.explain.params.explained_episode: episode 9 is",
         ),
         (("run", str(SMOKE), "--resume", "0123abcd"), "no workflow run '0123abcd'"),
     ]:

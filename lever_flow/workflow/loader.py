@@ -3,7 +3,7 @@ line and key."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,55 +49,79 @@ def _line_of(lines: dict[Key, int], key: Key) -> int | None:
     return None
 
 
-def _override(document: dict, override: str) -> None:
+@dataclass
+class _Origin:
+    """Where each key of the resolved document came from: a line of the file, or a ``-S`` override."""
+
+    path: Path
+    lines: dict[Key, int]
+    overrides: dict[Key, str] = field(default_factory=dict)  # the key an override set -> the override
+
+    def where(self, key: Key) -> str:
+        """The override that set ``key`` (or a key above it); else ``path:line`` of ``key`` (or of its nearest
+        enclosing key in the file) with the overrides that set something inside it."""
+        above = [k for k in self.overrides if key[: len(k)] == k]
+        if above:
+            return f"-S {self.overrides[max(above, key=len)]}"
+        inside = [f"-S {o}" for k, o in self.overrides.items() if k[: len(key)] == key]
+        if inside and key not in self.lines:  # the key is in the document only because of the overrides
+            return ", ".join(inside)
+        line = _line_of(self.lines, key)
+        where = f"{self.path}:{line}" if line else str(self.path)
+        return f"{where} with {', '.join(inside)}" if inside else where
+
+
+def _override(document: dict, override: str, origin: _Origin) -> None:
     """``STAGE.key.path=value`` sets ``stages.STAGE.params.key.path`` in a document whose structure has been
     validated; the value is read as YAML."""
-    if "=" not in override:
-        raise WorkflowError(f"override {override!r}: expected STAGE.key.path=value")
-    path, raw = override.split("=", 1)
+    path, equals, raw = override.partition("=")
     keys = path.strip().split(".")
     stages = document["stages"]
-    if len(keys) < 2 or keys[0] not in stages:
-        known = ", ".join(stages) or "none"
-        raise WorkflowError(f"override {override!r}: {keys[0]!r} is not a stage (stages: {known})")
+    if not equals or len(keys) < 2:
+        raise WorkflowError(
+            f"override {override!r}: expected STAGE.key.path=value, a key inside a stage's params "
+            f"(e.g. {next(iter(stages))}.agent.seed=1)"
+        )
+    if keys[0] not in stages:
+        raise WorkflowError(
+            f"override {override!r}: {keys[0]!r} is not a stage (stages: {', '.join(stages)})"
+        )
     stage = stages[keys[0]]
     if stage.get("params") is None:  # an empty ``params:``
         stage["params"] = {}
-    target = stage["params"]
-    for key in keys[1:-1]:
-        target = target.setdefault(key, {})
+    target, key = stage["params"], ("stages", keys[0], "params")
+    for part in keys[1:-1]:
+        target, key = target.setdefault(part, {}), (*key, part)
         if not isinstance(target, dict):
-            raise WorkflowError(f"override {override!r}: {key!r} is not a group of parameters")
+            raise WorkflowError(
+                f"{origin.where(key)}: {'.'.join(key)}: not a group of parameters (got {target!r}), so "
+                f"override {override!r} cannot set a key in it"
+            )
     try:
         target[keys[-1]] = yaml.safe_load(raw)
     except yaml.YAMLError as error:
-        raise WorkflowError(f"override {override!r}: value is not valid YAML ({error})") from None
+        problem = getattr(error, "problem", None) or error
+        raise WorkflowError(f"override {override!r}: value is not valid YAML ({problem})") from None
+    origin.overrides[(*key, keys[-1])] = override
 
 
-def _where(path: Path, lines: dict[Key, int], key: Key) -> str:
-    """``path:line`` of ``key`` (or of its nearest enclosing key in the file), else ``path``."""
-    line = _line_of(lines, key)
-    return f"{path}:{line}" if line else str(path)
-
-
-def _error(path: Path, lines: dict[Key, int], prefix: Key, error: pydantic.ValidationError) -> WorkflowError:
+def _error(origin: _Origin, prefix: Key, error: pydantic.ValidationError) -> WorkflowError:
     first = error.errors()[0]
     key = (*prefix, *(str(part) for part in first["loc"]))
-    where = _where(path, lines, key)
     dotted = ".".join(key) or "(document)"
     message = first["msg"].removeprefix("Value error, ")
     if first["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
         message = "unknown key"
     elif "input" in first and not isinstance(first["input"], dict):
         message += f" (got {first['input']!r})"
-    return WorkflowError(f"{where}: {dotted}: {message}")
+    return WorkflowError(f"{origin.where(key)}: {dotted}: {message}")
 
 
-def _validated(path: Path, lines: dict[Key, int], document: dict) -> Workflow:
+def _validated(origin: _Origin, document: dict) -> Workflow:
     try:
         return Workflow.model_validate(document)
     except pydantic.ValidationError as error:
-        raise _error(path, lines, (), error) from None
+        raise _error(origin, (), error) from None
 
 
 def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> LoadedWorkflow:
@@ -108,18 +132,18 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         raise WorkflowError(f"{path}: cannot read the workflow file ({error.strerror})") from None
     try:
         document = yaml.safe_load(text)
-        lines = _lines(yaml.compose(text)) if text.strip() else {}
+        origin = _Origin(path, _lines(yaml.compose(text)) if text.strip() else {})
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark else str(path)
         raise WorkflowError(f"{where}: not valid YAML: {getattr(error, 'problem', error)}") from None
     if not isinstance(document, dict):
         raise WorkflowError(f"{path}: a workflow is a mapping with 'name' and 'stages'")
-    workflow = _validated(path, lines, document)  # the file's own structure: overrides only set params
+    workflow = _validated(origin, document)  # the file's own structure: overrides only set params
     for override in overrides:
-        _override(document, override)
+        _override(document, override, origin)
     if overrides:
-        workflow = _validated(path, lines, document)
+        workflow = _validated(origin, document)
     params: dict[str, Any] = {}
     for name, stage in workflow.stages.items():
         kind = KINDS.get(stage.kind)
@@ -127,14 +151,14 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
             try:
                 params[name] = kind.params.model_validate(stage.params)
             except pydantic.ValidationError as error:
-                raise _error(path, lines, ("stages", name, "params"), error) from None
+                raise _error(origin, ("stages", name, "params"), error) from None
         else:
             params[name] = stage.params
-    _check_explained_episodes(path, lines, workflow, params)
+    _check_explained_episodes(origin, workflow, params)
     return LoadedWorkflow(path, workflow, params, document)
 
 
-def _check_explained_episodes(path: Path, lines: dict[Key, int], workflow: Workflow, params: dict) -> None:
+def _check_explained_episodes(origin: _Origin, workflow: Workflow, params: dict) -> None:
     """An explain stage's episodes must be among those its deploy stage runs: refused here, with the line,
     rather than after the workflow's training."""
     for name, stage in workflow.stages.items():
@@ -153,6 +177,6 @@ def _check_explained_episodes(path: Path, lines: dict[Key, int], workflow: Workf
                 if beyond:
                     dotted = ("stages", name, "params", key)
                     raise WorkflowError(
-                        f"{_where(path, lines, dotted)}: {'.'.join(dotted)}: episode {beyond[0]} is not "
+                        f"{origin.where(dotted)}: {'.'.join(dotted)}: episode {beyond[0]} is not "
                         f"among the {count} episodes (0-{count - 1}) of deploy stage {need!r}"
                     )
