@@ -124,9 +124,9 @@ class Stage(BaseModel):
 
 class Workflow(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str
+    name: Annotated[str, Field(min_length=1)]  # the MLflow experiment's
     description: str = ""
-    stages: dict[str, Stage]
+    stages: Annotated[dict[str, Stage], Field(min_length=1)]
 
     @model_validator(mode="after")
     def _graph(self) -> Workflow:
