@@ -8,10 +8,28 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from typer.core import TyperGroup
 
 from envs import BACKENDS
 
+
+class Commands(TyperGroup):
+    """The commands, with a tracking store that cannot be used as one line (any command that opens the
+    store can meet one)."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except Exception as error:
+            from lever_flow.tracking import TrackingError  # imports MLflow: only once something failed
+
+            if not isinstance(error, TrackingError):
+                raise
+            _fail(str(error))
+
+
 app = typer.Typer(
+    cls=Commands,
     help="lever-flow: the lever study (DDPG + HER, PyBullet -> MuJoCo -> real arm, SHAP) as a tracked "
     "experiment.",
     no_args_is_help=True,
@@ -437,7 +455,7 @@ def view(
     from lever_flow import tracking
     from lever_flow.viewer import RecordingNotFound, find_recordings
 
-    tracking.configure(tracking_uri)
+    tracking.configure(tracking_uri, existing=True)
     try:
         recordings = find_recordings(run_id, stage, episode)
     except RecordingNotFound as error:
@@ -464,7 +482,7 @@ def runs(
     from lever_flow.sweep import SEED_TAG, SWEEP_RUN_TAG, VARIANT_TAG
     from lever_flow.workflow.engine import ERROR_TAG, stage_results
 
-    tracking.configure(tracking_uri)
+    tracking.configure(tracking_uri, existing=True)
     experiments = [e.experiment_id for e in mlflow.search_experiments()]
     parents = (
         mlflow.search_runs(
@@ -504,17 +522,8 @@ def runs(
 
 
 def console_script() -> None:
-    """``lever-flow``: ``app``, with a tracking server that does not answer as one line (any command
-    that opens the store can meet one)."""
-    try:
-        app()
-    except Exception as error:
-        from lever_flow.tracking import TrackingError  # imports MLflow: only once something failed
-
-        if not isinstance(error, TrackingError):
-            raise
-        typer.echo(f"error: {error}", err=True)
-        sys.exit(2)
+    """``lever-flow``."""
+    app()
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from typing import Any
 from urllib.parse import urlparse
 
 import mlflow
+from mlflow.store.db.db_types import DATABASE_ENGINES
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; artefacts under ./mlruns
 SERVER_TIMEOUT_S = 5.0  # a tracking server that has not answered by then is not there
@@ -48,15 +49,43 @@ class TrackingError(Exception):
     """The tracking store cannot be used: nothing answers at its URI."""
 
 
-def configure(tracking_uri: str | None = None) -> str:
+def configure(tracking_uri: str | None = None, *, existing: bool = False) -> str:
     """Point MLflow at ``tracking_uri``, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db; an http(s)
-    URI must answer first (``TrackingError`` if not)."""
+    URI must answer first, and with ``existing`` a SQLite store must be there (``TrackingError`` if not:
+    commands that only read the store should not create one)."""
     uri = tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    check_uri(uri, "tracking URI" if tracking_uri else "$MLFLOW_TRACKING_URI")
+    if existing and missing_sqlite_store(uri):
+        relative = not Path(uri.removeprefix("sqlite:///")).is_absolute()
+        where = f"{uri} in {Path.cwd()}" if relative else uri
+        raise TrackingError(f"there is no MLflow store at {where}; `lever-flow run` creates one")
     if is_server(uri):
         check_server(uri)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # keep errors to one line
     mlflow.set_tracking_uri(uri)
     return uri
+
+
+def check_uri(uri: str, name: str = "tracking URI") -> None:
+    """Refuse a URI that is neither a database store nor a server before MLflow does, in a traceback."""
+    scheme = urlparse(uri).scheme.split("+")[0]  # postgresql+psycopg2: a database and its driver
+    if scheme in ("", "file"):
+        raise TrackingError(
+            f"{name} {uri!r} is a path: MLflow's file store is deprecated and lever-flow does not use "
+            f"it; use {DEFAULT_TRACKING_URI} or a server's http(s):// address"
+        )
+    if scheme not in (*DATABASE_ENGINES, "http", "https"):
+        raise TrackingError(
+            f"{name} {uri!r} is not an MLflow store or server: use {DEFAULT_TRACKING_URI}, another "
+            f"database ({', '.join(e for e in DATABASE_ENGINES if e != 'sqlite')}) or a server's http(s):// "
+            "address"
+        )
+
+
+def missing_sqlite_store(uri: str) -> bool:
+    """A SQLite store that does not exist yet (MLflow would create it just to find nothing)."""
+    prefix = "sqlite:///"
+    return uri.startswith(prefix) and not Path(uri.removeprefix(prefix)).is_file()
 
 
 def is_server(uri: str) -> bool:

@@ -1,5 +1,6 @@
 """The console script, run as a user runs it."""
 
+import os
 import signal
 import subprocess
 import sys
@@ -147,3 +148,75 @@ def test_train_help_lists_its_options():
     assert result.returncode == 0
     for option in ("--epochs", "--algorithm", "--resume", "--backend", "--lr"):
         assert option in result.stdout
+
+
+ROOT = Path(__file__).resolve().parent.parent
+SMOKE = ROOT / "workflows" / "smoke.yaml"
+
+
+def run_in(cwd: Path, *args, env: dict[str, str] | None = None):
+    """The CLI in ``cwd``, without this process's MLflow variables: on the default store there."""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    return subprocess.run(
+        [str(BIN / "lever-flow"), *map(str, args)],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**clean, **(env or {})},
+    )
+
+
+def one_error_line(result) -> str:
+    """The one line a refused command says; it must say nothing else."""
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    return lines[0]
+
+
+NOT_A_STORE = "error: tracking URI {uri!r} is not an MLflow store or server: use sqlite:///mlflow.db"
+FILE_STORE = "error: tracking URI {uri!r} is a path: MLflow's file store is deprecated"
+
+
+@pytest.mark.parametrize(
+    ("args", "uri", "message"),
+    [
+        (("runs",), "bogus://x", NOT_A_STORE),
+        (("run", SMOKE), "bogus://x", NOT_A_STORE),
+        (("sweep", SMOKE), "bogus://x", NOT_A_STORE),
+        (("stage", "explain", "--run-id", "abc"), "bogus://x", NOT_A_STORE),
+        (("view", "abc"), "bogus://x", NOT_A_STORE),
+        (("ui",), "bogus://x", NOT_A_STORE),
+        (("runs",), "notaurl", FILE_STORE),
+        (("run", SMOKE), "file:///tmp/mlruns", FILE_STORE),
+    ],
+    ids=lambda value: str(value).split("/")[-1] if isinstance(value, Path) else None,
+)
+def test_a_tracking_uri_that_is_no_store_or_server_is_one_line(tmp_path, args, uri, message):
+    said = one_error_line(run_in(tmp_path, *args, "--tracking-uri", uri))
+    assert said.startswith(message.format(uri=uri)), said
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_tracking_uri_from_the_environment_is_checked_and_named(tmp_path):
+    said = one_error_line(run_in(tmp_path, "runs", env={"MLFLOW_TRACKING_URI": "bogus://x"}))
+    assert said.startswith("error: $MLFLOW_TRACKING_URI 'bogus://x' is not an MLflow store or server"), said
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("runs",),
+        ("runs", "--tracking-uri", "sqlite:///{tmp}/typo/m.db"),
+        ("view", "abc"),
+        ("stage", "explain", "--run-id", "abc"),
+        ("run", SMOKE, "--resume", "abc"),
+    ],
+    ids=["runs", "runs-typo", "view", "stage", "run-resume"],
+)
+def test_a_command_that_reads_a_missing_store_says_so_and_creates_none(tmp_path, args):
+    args = [str(arg).format(tmp=tmp_path) for arg in args]
+    uri = args[-1] if args[-1].startswith("sqlite") else f"sqlite:///mlflow.db in {tmp_path}"
+    said = one_error_line(run_in(tmp_path, *args))
+    assert said == f"error: there is no MLflow store at {uri}; `lever-flow run` creates one", said
+    assert not list(tmp_path.iterdir())

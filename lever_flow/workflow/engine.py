@@ -139,7 +139,7 @@ def run_workflow(
     order = workflow.order()
     for name in order if only is None else [only]:  # refuse before any run exists, not half-way through
         _stage_runner(workflow.stages[name].kind)
-    tracking.configure(tracking_uri)
+    tracking.configure(tracking_uri, existing=resume_run_id is not None)
     done: dict[str, str] = {}
     if resume_run_id is not None:
         _workflow_run(resume_run_id, workflow.name)
@@ -259,7 +259,7 @@ def workflow_of_run(run_id: str, overrides: tuple[str, ...] = (), tracking_uri: 
 
     from lever_flow.workflow.loader import load_workflow
 
-    tracking.configure(tracking_uri)
+    tracking.configure(tracking_uri, existing=True)
     _workflow_run(run_id)
     shown = f"<workflow run {run_id}>/{WORKFLOW_ARTEFACT}"  # what messages should name
     with tempfile.TemporaryDirectory() as workdir:
