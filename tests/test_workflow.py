@@ -341,6 +341,12 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
         ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
         ("name: x\nstages: {}\n", [], ":2: stages: Dictionary should have at least 1 item"),
+        ("name: x\nstages:\n  a: {kind: train}\n  a: {kind: deploy}\n", [], "bad.yaml:4: duplicate key 'a'"),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {seed: 1, seed: 2}\n",
+            [],
+            "bad.yaml:6: duplicate key 'seed'",
+        ),
         ("name: ''\nstages:\n  a: {kind: train}\n", [], ":1: name: String should have at least 1 character"),
         (
             "name: x\nstages:\n  a:\n    kind: train\n    params: 3\n",

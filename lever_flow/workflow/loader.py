@@ -31,6 +31,24 @@ class LoadedWorkflow:
         return self.params[name]
 
 
+class _DuplicateKey(yaml.constructor.ConstructorError):
+    """A mapping key given twice."""
+
+
+class _Loader(yaml.SafeLoader):
+    """Safe YAML that refuses a repeated mapping key (PyYAML keeps the last one, silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen = set()
+        for key_node, _ in node.value:
+            if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                key = self.construct_object(key_node)
+                if key in seen:
+                    raise _DuplicateKey(problem=f"duplicate key {key!r}", problem_mark=key_node.start_mark)
+                seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
 def _lines(node: yaml.Node, key: Key = (), out: dict[Key, int] | None = None) -> dict[Key, int]:
     """Line (1-based) of every mapping key in a composed YAML document."""
     out = {} if out is None else out
@@ -98,7 +116,7 @@ def _override(document: dict, override: str, origin: _Origin) -> None:
                 f"override {override!r} cannot set a key in it"
             )
     try:
-        target[keys[-1]] = yaml.safe_load(raw)
+        target[keys[-1]] = yaml.load(raw, _Loader)
     except yaml.YAMLError as error:
         problem = getattr(error, "problem", None) or error
         raise WorkflowError(f"override {override!r}: value is not valid YAML ({problem})") from None
@@ -131,12 +149,13 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
     except OSError as error:
         raise WorkflowError(f"{path}: cannot read the workflow file ({error.strerror})") from None
     try:
-        document = yaml.safe_load(text)
+        document = yaml.load(text, _Loader)
         origin = _Origin(path, _lines(yaml.compose(text)) if text.strip() else {})
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark else str(path)
-        raise WorkflowError(f"{where}: not valid YAML: {getattr(error, 'problem', error)}") from None
+        invalid = "" if isinstance(error, _DuplicateKey) else "not valid YAML: "
+        raise WorkflowError(f"{where}: {invalid}{getattr(error, 'problem', error)}") from None
     if not isinstance(document, dict):
         raise WorkflowError(f"{path}: a workflow is a mapping with 'name' and 'stages'")
     workflow = _validated(origin, document)  # the file's own structure: overrides only set params
