@@ -54,7 +54,7 @@ def main() -> None:
 @app.command()
 def oracle(
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to run.")] = 10,
-    seed: Annotated[int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode; episode i uses seed + i.")] = 0,
     start: Annotated[
         Start, typer.Option(help="Start each episode from home or grasping the lever.")
     ] = Start.home,
@@ -111,7 +111,7 @@ def train(
         ),
     ] = None,
     seed: Annotated[
-        int | None, typer.Option(help="Seed of networks, exploration and episodes [default: 0].")
+        int | None, typer.Option(min=0, help="Seed of networks, exploration and episodes [default: 0].")
     ] = None,
     algorithm: Annotated[
         Algorithm | None, typer.Option(help="DDPG as in the paper, or TD3 [default: ddpg].")
@@ -353,14 +353,18 @@ def stage(
 
 @app.command()
 def ui(
-    port: Annotated[int, typer.Option(help="Port of the MLflow UI on 127.0.0.1.")] = 5000,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="Port of the MLflow UI on 127.0.0.1.")] = 5000,
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
     workers: Annotated[
-        int, typer.Option(help="Server worker processes; one serves one person's browser and starts fastest.")
+        int,
+        typer.Option(
+            min=1, help="Server worker processes; one serves one person's browser and starts fastest."
+        ),
     ] = 1,
 ) -> None:
     """Start the MLflow UI on the current store (a tracking server serves its own: open its address)."""
     import os
+    import socket
 
     from lever_flow import tracking
 
@@ -368,6 +372,12 @@ def ui(
     if tracking.is_server(uri):  # `mlflow ui` cannot serve a store behind a server
         typer.echo(f"{uri} is an MLflow server, which serves its own UI: open {uri} in a browser")
         return
+    with socket.socket() as probe:  # taken: one line now, not the server's logs and traceback
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as error:
+            _fail(f"--port {port}: cannot serve on 127.0.0.1:{port} ({error.strerror}); pick another port")
     mlflow = os.path.join(os.path.dirname(sys.executable), "mlflow")
     typer.echo(f"MLflow UI for {uri} on http://127.0.0.1:{port}")
     os.execv(
@@ -414,11 +424,15 @@ def emulate(
         sys.stdout.flush()
 
     config = HardwareConfig()
-    config = dataclasses.replace(
-        config,
-        adc_zero=config.adc_zero if adc_zero is None else adc_zero,
-        rad_per_count=config.rad_per_count if rad_per_count is None else rad_per_count,
-    )
+    for option, field, value in [
+        ("--adc-zero", "adc_zero", adc_zero),
+        ("--rad-per-count", "rad_per_count", rad_per_count),
+    ]:
+        if value is not None:  # one at a time: an error is that option's
+            try:
+                config = dataclasses.replace(config, **{field: value})
+            except ValueError as error:
+                _fail(f"{option}: {error}")
     emulator = Emulator(config, faults, log=say)
     signal.signal(signal.SIGTERM, lambda *_: emulator.stop())
     try:

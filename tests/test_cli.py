@@ -220,3 +220,35 @@ def test_a_command_that_reads_a_missing_store_says_so_and_creates_none(tmp_path,
     said = one_error_line(run_in(tmp_path, *args))
     assert said == f"error: there is no MLflow store at {uri}; `lever-flow run` creates one", said
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("train", "--seed", "-1", "--epochs", "1"), "Invalid value for '--seed'"),
+        (("oracle", "--episodes", "2", "--seed", "-5"), "Invalid value for '--seed'"),
+        (("ui", "--port", "-1"), "Invalid value for '--port'"),
+        (("ui", "--port", "99999"), "Invalid value for '--port'"),
+        (("ui", "--workers", "0"), "Invalid value for '--workers'"),
+        (("emulate", "--rad-per-count", "0"), "error: --rad-per-count: rad_per_count=0.0 must be finite"),
+        (("emulate", "--adc-zero", "nan"), "error: --adc-zero: adc_zero=nan is not a reading (0..1023)"),
+    ],
+    ids=lambda value: "-".join(value[:2]) if isinstance(value, tuple) else None,
+)
+def test_an_option_out_of_range_is_refused_before_anything_starts(tmp_path, args, message):
+    (tmp_path / "mlflow.db").touch()  # ui: a store to serve, were the option good
+    result = run_in(tmp_path, *args)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert message in unboxed(result.stderr) and result.stdout == "", result.stdout + result.stderr
+
+
+def test_ui_on_a_port_in_use_says_so_in_one_line(tmp_path):
+    import socket
+
+    (tmp_path / "mlflow.db").touch()
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        said = one_error_line(run_in(tmp_path, "ui", "--port", port))
+    assert said.startswith(f"error: --port {port}: cannot serve on 127.0.0.1:{port} (Address already in use)")

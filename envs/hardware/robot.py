@@ -42,6 +42,12 @@ class HardwareConfig:
     placement_tolerance: float = 0.03  # rad: how close the lever must be to an episode's start angle
     placement_timeout: float = 120.0  # s the operator has to put the lever there
 
+    def __post_init__(self):
+        if not 0 <= self.adc_zero <= ADC_MAX:  # also refuses nan
+            raise ValueError(f"adc_zero={self.adc_zero} is not a reading (0..{ADC_MAX})")
+        if not math.isfinite(self.rad_per_count) or self.rad_per_count == 0:  # negative: a reversed pot
+            raise ValueError(f"rad_per_count={self.rad_per_count} must be finite and not 0")
+
 
 @dataclass(frozen=True)
 class RobotState:
