@@ -336,8 +336,16 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             [],
             ":6: stages.a.params.collector: episodes_per_cycle=2 cannot be split evenly over workers=3",
         ),
-        ("name: x\nstages:\n  a: {kind: train, needs: [b]}\n  b: {kind: train, needs: [a]}\n", [], "cycle"),
-        ("name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n", [], "needs unknown stage 'ghost'"),
+        (
+            "name: x\nstages:\n  a: {kind: train, needs: [b]}\n  b: {kind: train, needs: [a]}\n",
+            [],
+            ":4: stages.b.needs: stages form a cycle: a -> b -> a",
+        ),
+        (
+            "name: x\nstages:\n  a: {kind: train, needs: [ghost]}\n",
+            [],
+            ":3: stages.a.needs: stage 'a' needs unknown stage 'ghost'",
+        ),
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
         ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
         ("name: x\nstages: {}\n", [], ":2: stages: Dictionary should have at least 1 item"),

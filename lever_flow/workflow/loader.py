@@ -125,7 +125,8 @@ def _override(document: dict, override: str, origin: _Origin) -> None:
 
 def _error(origin: _Origin, prefix: Key, error: pydantic.ValidationError) -> WorkflowError:
     first = error.errors()[0]
-    key = (*prefix, *(str(part) for part in first["loc"]))
+    within = getattr(first.get("ctx", {}).get("error"), "key", ())  # a ``KeyedValueError``'s
+    key = (*prefix, *(str(part) for part in first["loc"]), *within)
     dotted = ".".join(key) or "(document)"
     message = first["msg"].removeprefix("Value error, ")
     if first["type"] in ("extra_forbidden", "unexpected_keyword_argument"):

@@ -18,6 +18,15 @@ from lever_flow.agent.config import AgentConfig, CollectorConfig
 STAGE_KINDS = ("train", "deploy", "explain")
 
 
+class KeyedValueError(ValueError):
+    """A ValueError about one key inside the value validated (a stage's ``needs``, say): the loader
+    reports that key and its line."""
+
+    def __init__(self, key: tuple[str, ...], message: str):
+        super().__init__(message)
+        self.key = key
+
+
 class TrainParams(BaseModel):
     """A ``train`` stage: pretraining, or fine-tuning from the policy of the train stage it needs."""
 
@@ -133,7 +142,9 @@ class Workflow(BaseModel):
         for name, stage in self.stages.items():
             for need in stage.needs:
                 if need not in self.stages:
-                    raise ValueError(f"stage {name!r} needs unknown stage {need!r}")
+                    raise KeyedValueError(
+                        ("stages", name, "needs"), f"stage {name!r} needs unknown stage {need!r}"
+                    )
         self.order()  # raises on a cycle
         return self
 
@@ -147,7 +158,8 @@ class Workflow(BaseModel):
                 return
             if name in visiting:
                 cycle = " -> ".join([*visiting[visiting.index(name) :], name])
-                raise ValueError(f"stages form a cycle: {cycle}")
+                # the needs that close the cycle: those of the stage being visited
+                raise KeyedValueError(("stages", visiting[-1], "needs"), f"stages form a cycle: {cycle}")
             visiting.append(name)
             for need in self.stages[name].needs:
                 visit(need)
