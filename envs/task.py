@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import StrictInt  # workflow files: YAML's true/false are not the integers 1/0
 
 from envs import kinematics
 from envs.params import (
@@ -63,7 +64,7 @@ class TaskConfig:
 
     __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
 
-    horizon: int = 100  # steps per episode (ours); success does not end an episode
+    horizon: StrictInt = 100  # steps per episode (ours); success does not end an episode
     control_period: float = 0.05  # s per step (ours)
     action_scale: float = 0.1  # a_s: rad of joint change per unit action
     success_threshold: float = 0.025  # rad: reward 0 inside, -1 outside

@@ -349,6 +349,33 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
         ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
         ("name: x\nstages: {}\n", [], ":2: stages: Dictionary should have at least 1 item"),
+        (  # PyBullet cannot randomise dynamics: refused here, not after the stages before it have trained
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n"
+            "      task: {randomization: {enabled: true}}\n",
+            [],
+            ":6: stages.a.params.task.randomization.enabled: backend pybullet cannot randomise dynamics",
+        ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      backend: mujoco\n"
+            "      task: {randomization: {enabled: true}}\n",
+            ["a.backend=pybullet"],
+            ":7: stages.a.params.task.randomization.enabled: backend pybullet cannot randomise dynamics",
+        ),
+        (
+            "name: x\nstages:\n  a: {kind: train}\n",
+            ["a.task.randomization.enabled=true"],
+            "error: -S a.task.randomization.enabled=true: stages.a.params.task.randomization.enabled: ",
+        ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {seed: -1}\n",
+            [],
+            ":6: stages.a.params.agent: seed=-1 must not be negative",
+        ),
+        (
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {epochs: true}\n",
+            [],
+            ":6: stages.a.params.agent.epochs: Input should be a valid integer (got True)",
+        ),
         ("name: x\nstages:\n  a: {kind: train}\n  a: {kind: deploy}\n", [], "bad.yaml:4: duplicate key 'a'"),
         (
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {seed: 1, seed: 2}\n",
@@ -428,6 +455,22 @@ def test_an_empty_params_is_no_params_and_an_override_applies(tmp_path):
     workflow.write_text("name: x\nstages:\n  a:\n    kind: train\n    params:\n")
     assert load_workflow(workflow).stage_params("a").agent == AgentConfig()
     assert load_workflow(workflow, ["a.agent.seed=1"]).stage_params("a").agent.seed == 1
+
+
+def test_yaml_numbers_load_as_parameters_and_booleans_are_not_integers(tmp_path):
+    from lever_flow.workflow.loader import WorkflowError, load_workflow
+
+    workflow = tmp_path / "numbers.yaml"
+    workflow.write_text(
+        "name: x\nstages:\n  a:\n    kind: train\n    params:\n"
+        "      agent: {epochs: 3, lr_actor: 1.0e-3, lr_critic: 1, hidden_sizes: [64, 64]}\n"
+    )
+    agent = load_workflow(workflow, ["a.agent.noise_eps=5e-2"]).stage_params("a").agent  # 5e-2: a YAML string
+    assert (agent.epochs, agent.lr_actor, agent.lr_critic, agent.noise_eps) == (3, 1e-3, 1.0, 0.05)
+    assert agent.hidden_sizes == (64, 64)
+    for override in ("a.agent.seed=false", "a.agent.hidden_sizes=[true]", "a.collector.workers=true"):
+        with pytest.raises(WorkflowError, match="Input should be a valid integer"):
+            load_workflow(workflow, [override])
 
 
 @pytest.fixture

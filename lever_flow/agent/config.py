@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from pydantic import StrictInt  # workflow files: YAML's true/false are not the integers 1/0
+
 CollectorBackend = Literal["local", "multiprocess", "ray", "background"]
 COLLECTOR_BACKENDS: tuple[str, ...] = CollectorBackend.__args__
 
@@ -22,16 +24,16 @@ class AgentConfig:
     action_l2: float = 1.0  # weight of the actor's mean squared action penalty
     noise_eps: float = 0.2  # std of Gaussian exploration noise on the actor's action
     random_eps: float = 0.18  # probability of a uniformly random action instead
-    replay_k: int = 4  # HER "future" relabelling: k relabelled per real goal, ratio k/(k+1) = 0.8
-    batch_size: int = 256
-    hidden_sizes: tuple[int, ...] = (256, 256, 256)  # actor 20->256->256->256->4, critic 24->...->1
+    replay_k: StrictInt = 4  # HER "future" relabelling: k relabelled per real goal, ratio k/(k+1) = 0.8
+    batch_size: StrictInt = 256
+    hidden_sizes: tuple[StrictInt, ...] = (256, 256, 256)  # actor 20->256->256->256->4, critic 24->...->1
     polyak: float = 0.95  # target networks keep this fraction at each cycle's update
-    buffer_size: int = 1_000_000  # transitions
-    updates_per_cycle: int = 40  # gradient steps after each cycle's episodes
-    episodes_per_cycle: int = 2
-    epochs: int = 50
-    episodes_per_epoch: int = 30  # the paper: 50 x 30 = 1500 training episodes
-    test_episodes: int = 10  # deterministic, per epoch: success_rate
+    buffer_size: StrictInt = 1_000_000  # transitions
+    updates_per_cycle: StrictInt = 40  # gradient steps after each cycle's episodes
+    episodes_per_cycle: StrictInt = 2
+    epochs: StrictInt = 50
+    episodes_per_epoch: StrictInt = 30  # the paper: 50 x 30 = 1500 training episodes
+    test_episodes: StrictInt = 10  # deterministic, per epoch: success_rate
     grasp_start_probability: float = 0.5  # training episodes that start grasping the lever
     # fine-tuning (ours): this share of every batch comes from the upstream stage's replay, the episodes of
     # the simulator it was trained in (RLPD's symmetric sampling), so the critic is not refit to the
@@ -41,9 +43,9 @@ class AgentConfig:
     norm_eps: float = 0.01  # floor on the normaliser's std
     td3_policy_noise: float = 0.2  # td3: std of the noise on the target action...
     td3_noise_clip: float = 0.5  # ...clipped to this
-    td3_actor_delay: int = 2  # td3: one actor update per this many critic updates
-    seed: int = 0
-    torch_threads: int = 2
+    td3_actor_delay: StrictInt = 2  # td3: one actor update per this many critic updates
+    seed: StrictInt = 0
+    torch_threads: StrictInt = 2
 
     def __post_init__(self):
         if self.algorithm not in ("ddpg", "td3"):
@@ -55,6 +57,8 @@ class AgentConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        if self.seed < 0:  # numpy and gymnasium take seeds in [0, 2**32)
+            raise ValueError(f"seed={self.seed} must not be negative")
         if not 0.0 <= self.upstream_replay_share < 1.0:
             raise ValueError(f"upstream_replay_share={self.upstream_replay_share} must be in [0, 1)")
         if self.episodes_per_epoch % self.episodes_per_cycle:
@@ -88,7 +92,7 @@ class CollectorConfig:
 
     __pydantic_config__ = {"extra": "forbid"}
 
-    workers: int = 1
+    workers: StrictInt = 1
     backend: CollectorBackend = "local"
 
     def __post_init__(self):

@@ -9,7 +9,15 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictInt,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from envs.hardware.robot import HardwareConfig
 from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
@@ -35,7 +43,7 @@ class TrainParams(BaseModel):
     agent: AgentConfig = AgentConfig()
     collector: CollectorConfig = CollectorConfig()  # where episodes are collected: this process, or workers
     task: TaskConfig = TaskConfig()
-    eval_episodes: Annotated[int, Field(ge=1)] = 100  # held-out seeded episodes scored after training
+    eval_episodes: Annotated[StrictInt, Field(ge=1)] = 100  # held-out seeded episodes scored after training
 
     @field_validator("collector")
     @classmethod
@@ -43,6 +51,15 @@ class TrainParams(BaseModel):
         if "agent" in info.data:  # else the agent's own error is reported
             collector.episodes_per_worker(info.data["agent"].episodes_per_cycle)
         return collector
+
+    @model_validator(mode="after")
+    def _randomises_in_mujoco(self) -> TrainParams:
+        if self.task.randomization.enabled and self.backend != "mujoco":  # the PyBullet env refuses it
+            raise KeyedValueError(
+                ("task", "randomization", "enabled"),
+                f"backend {self.backend} cannot randomise dynamics (backend mujoco can)",
+            )
+        return self
 
 
 class DeployParams(BaseModel):
@@ -92,22 +109,22 @@ class SecondEstimatorParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     masker: Masker = "independent"
-    max_evals: Annotated[int, Field(ge=50)] = 500  # model evaluations per explained step
-    background_samples: Annotated[int, Field(ge=1)] = 100  # background rows each evaluation averages
-    seed: int = 0
+    max_evals: Annotated[StrictInt, Field(ge=50)] = 500  # model evaluations per explained step
+    background_samples: Annotated[StrictInt, Field(ge=1)] = 100  # background rows each evaluation averages
+    seed: Annotated[StrictInt, Field(ge=0)] = 0  # numpy's seeds are not negative
 
 
 class ExplainParams(BaseModel):
     """An ``explain`` stage: SHAP attributions of the deployed policy over one of the deploy episodes."""
 
     model_config = ConfigDict(extra="forbid")
-    explained_episode: Annotated[int, Field(ge=0)] = 0  # the paper explained its first episode
-    background_episodes: list[Annotated[int, Field(ge=0)]] | None = None  # None: all the other episodes
+    explained_episode: Annotated[StrictInt, Field(ge=0)] = 0  # the paper explained its first episode
+    background_episodes: list[Annotated[StrictInt, Field(ge=0)]] | None = None  # None: all the other episodes
     second_estimator: SecondEstimatorParams = SecondEstimatorParams()
-    top_k: Annotated[int, Field(ge=1)] = 6  # features labelled in the force plots
+    top_k: Annotated[StrictInt, Field(ge=1)] = 6  # features labelled in the force plots
     # DeepExplainer runs one small backward pass per step and action: on a busy machine a second torch
     # thread mostly waits (benchmarks/explain_speed.py measures both)
-    torch_threads: Annotated[int, Field(ge=1)] = 1
+    torch_threads: Annotated[StrictInt, Field(ge=1)] = 1
 
     @model_validator(mode="after")
     def _background_is_not_explained(self) -> ExplainParams:
