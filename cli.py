@@ -454,7 +454,14 @@ def view(
     stage: Annotated[
         str | None, typer.Option(help="Stage of a workflow run [default: the last with recordings].")
     ] = None,
-    episode: Annotated[int, typer.Option(min=0, help="Episode of the stage's reviewed episodes.")] = 0,
+    episode: Annotated[
+        int | None,
+        typer.Option(
+            min=0,
+            help="Episode of the stage's reviewed episodes (default: 0; an explain stage shows the one it "
+            "explained).",
+        ),
+    ] = None,
     viewer: Annotated[
         bool, typer.Option(help="Open the Rerun viewer (without a display: only print the file's path).")
     ] = True,
@@ -471,9 +478,15 @@ def view(
 
     tracking.configure(tracking_uri, existing=True)
     try:
-        recordings = find_recordings(run_id, stage, episode)
+        recordings = find_recordings(run_id, stage, episode or 0)
     except RecordingNotFound as error:
         _fail(str(error))
+    if episode is not None and len(recordings) > 1:  # an explanation: its episode's replay and attributions
+        replay_run, replay = recordings[0]
+        _fail(
+            f"--episode {episode}: an explain stage shows the episode it explained ({replay} of run "
+            f"{replay_run}); view its deploy stage for the others"
+        )
     paths = [mlflow.artifacts.download_artifacts(run_id=r, artifact_path=a) for r, a in recordings]
     for path in paths:
         typer.echo(path)

@@ -252,3 +252,38 @@ def test_ui_on_a_port_in_use_says_so_in_one_line(tmp_path):
         port = taken.getsockname()[1]
         said = one_error_line(run_in(tmp_path, "ui", "--port", port))
     assert said.startswith(f"error: --port {port}: cannot serve on 127.0.0.1:{port} (Address already in use)")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One smoke workflow run in a store of its own: its directory and the workflow run's id."""
+    cwd = tmp_path_factory.mktemp("smoke")
+    result = run_in(cwd, "run", SMOKE)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return cwd, result.stdout.strip().splitlines()[-1].split()[-1]
+
+
+def test_a_resumed_run_refuses_parameters_other_than_those_it_ran_with(smoke):
+    cwd, run_id = smoke
+    said = one_error_line(run_in(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=5"))
+    assert said == (
+        f"error: pretrain.agent.seed=5, but workflow run {run_id} ran with pretrain.agent.seed=0: a resumed "
+        "run keeps its parameters (drop the override or edit, or start a new run without --resume)"
+    )
+    same = run_in(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=0")
+    assert same.returncode == 0 and same.stdout.splitlines()[-1] == f"workflow run {run_id}", same.stderr
+
+
+def test_a_stage_rerun_refuses_overrides_of_the_stages_it_keeps(smoke):
+    cwd, run_id = smoke
+    said = one_error_line(run_in(cwd, "stage", "explain", "--run-id", run_id, "-S", "pretrain.agent.seed=5"))
+    assert said == (
+        f"error: pretrain.agent.seed=5: stage 'pretrain' does not run again (only 'explain' does) and keeps "
+        f"workflow run {run_id}'s pretrain.agent.seed=0; override only explain.*"
+    )
+
+
+def test_view_refuses_an_episode_of_an_explain_stage(smoke):
+    cwd, run_id = smoke
+    said = one_error_line(run_in(cwd, "view", run_id, "--stage", "explain", "--episode", "5", "--no-viewer"))
+    assert said.startswith("error: --episode 5: an explain stage shows the episode it explained (episodes/")

@@ -143,6 +143,7 @@ def run_workflow(
     done: dict[str, str] = {}
     if resume_run_id is not None:
         _workflow_run(resume_run_id, workflow.name)
+        _check_unchanged(loaded, resume_run_id, only)
         done = finished_stages(resume_run_id)
         if only is not None:
             missing = [need for need in workflow.stages[only].needs if need not in done]
@@ -230,6 +231,35 @@ def run_workflow(
     return parent.info.run_id
 
 
+def _check_unchanged(loaded: LoadedWorkflow, run_id: str, only: str | None) -> None:
+    """Refuse parameters that differ from those workflow run ``run_id`` ran with, but in stage ``only``
+    (the one stage run again): a resumed run keeps its parameters, and the stages it keeps theirs."""
+    ran = _logged_workflow(run_id)
+    if set(ran.workflow.stages) != set(loaded.workflow.stages):
+        raise WorkflowError(
+            f"{loaded.path} has stages {', '.join(loaded.workflow.stages)}; workflow run {run_id} has "
+            f"{', '.join(ran.workflow.stages)}: a resumed run keeps its stages (start a new run instead)"
+        )
+    for name in loaded.workflow.order():
+        if name == only:
+            continue
+        before = tracking.flatten(_plain(ran.stage_params(name)), name)
+        now = tracking.flatten(_plain(loaded.stage_params(name)), name)
+        changed = sorted(key for key in before.keys() | now.keys() if before.get(key) != now.get(key))
+        if not changed:
+            continue
+        key = changed[0]
+        if only is not None:
+            raise WorkflowError(
+                f"{key}={now.get(key)}: stage {name!r} does not run again (only {only!r} does) and keeps "
+                f"workflow run {run_id}'s {key}={before.get(key)}; override only {only}.*"
+            )
+        raise WorkflowError(
+            f"{key}={now.get(key)}, but workflow run {run_id} ran with {key}={before.get(key)}: a resumed "
+            "run keeps its parameters (drop the override or edit, or start a new run without --resume)"
+        )
+
+
 def error_line(error: BaseException) -> str:
     """An error in one line: a ``WorkflowError``'s message as it is, anything else with its type."""
     text = next(iter(str(error).strip().splitlines()), "")
@@ -255,12 +285,17 @@ def stage_results(run_id: str) -> list[tuple[mlflow.entities.Run, dict[str, floa
 
 def workflow_of_run(run_id: str, overrides: tuple[str, ...] = (), tracking_uri: str | None = None):
     """The resolved workflow a workflow run ran (its ``workflow.yaml`` artefact), overrides applied."""
+    tracking.configure(tracking_uri, existing=True)
+    _workflow_run(run_id)
+    return _logged_workflow(run_id, overrides)
+
+
+def _logged_workflow(run_id: str, overrides: tuple[str, ...] = ()) -> LoadedWorkflow:
+    """The ``workflow.yaml`` of workflow run ``run_id`` in the current store, loaded with ``overrides``."""
     import tempfile
 
     from lever_flow.workflow.loader import load_workflow
 
-    tracking.configure(tracking_uri, existing=True)
-    _workflow_run(run_id)
     shown = f"<workflow run {run_id}>/{WORKFLOW_ARTEFACT}"  # what messages should name
     with tempfile.TemporaryDirectory() as workdir:
         path = mlflow.artifacts.download_artifacts(
