@@ -364,7 +364,7 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         (
             "name: x\nstages:\n  a: {kind: train}\n",
             ["a.task.randomization.enabled=true"],
-            "error: -S a.task.randomization.enabled=true: stages.a.params.task.randomization.enabled: ",
+            "bad.yaml -S a.task.randomization.enabled=true: stages.a.params.task.randomization.enabled: ",
         ),
         (
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {seed: -1}\n",
@@ -402,7 +402,7 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         (  # what an override sets is named by the override, not by a line of the file
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {epochs: 1}\n",
             ["a.agent.sed=1"],
-            "error: -S a.agent.sed=1: stages.a.params.agent.sed: unknown key",
+            "bad.yaml -S a.agent.sed=1: stages.a.params.agent.sed: unknown key",
         ),
         (
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {epochs: 1}\n",
@@ -412,7 +412,7 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         (
             "name: x\nstages:\n  a: {kind: train}\n",
             ["a.collector.workers=3", "a.collector.backend=ray"],
-            "error: -S a.collector.workers=3, -S a.collector.backend=ray: stages.a.params.collector: ",
+            "bad.yaml -S a.collector.workers=3 -S a.collector.backend=ray: stages.a.params.collector: ",
         ),
         (
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: 3\n",
@@ -621,9 +621,9 @@ def test_a_stage_reruns_inside_an_existing_workflow_run(smoke):
     for args, message in [
         (("stage", "finetune", "--run-id", "0123abcd"), "no workflow run '0123abcd'"),
         (("stage", "ghost", "--run-id", run_id), "no stage 'ghost'"),
-        (  # a refused override is named as such, not by a line of the workflow run's file
+        (  # a refused override is named by the workflow run it was given for
             ("stage", "explain", "--run-id", run_id, "-S", "explain.explained_episode=9"),
-            "error: -S explain.explained_episode=9: stages.explain.params.explained_episode: episode 9 is",
+            f"error: <workflow run {run_id}>/workflow.yaml -S explain.explained_episode=9: stages.explain.",
         ),
         (("run", str(SMOKE), "--resume", "0123abcd"), "no workflow run '0123abcd'"),
     ]:

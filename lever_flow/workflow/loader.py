@@ -76,17 +76,17 @@ class _Origin:
     overrides: dict[Key, str] = field(default_factory=dict)  # the key an override set -> the override
 
     def where(self, key: Key) -> str:
-        """The override that set ``key`` (or a key above it); else ``path:line`` of ``key`` (or of its nearest
-        enclosing key in the file) with the overrides that set something inside it."""
+        """``path -S override`` for the override that set ``key`` (or a key above it); else ``path:line`` of
+        ``key`` (or of its nearest enclosing key in the file) with the overrides that set keys inside it."""
         above = [k for k in self.overrides if key[: len(k)] == k]
         if above:
-            return f"-S {self.overrides[max(above, key=len)]}"
-        inside = [f"-S {o}" for k, o in self.overrides.items() if k[: len(key)] == key]
+            return f"{self.path} -S {self.overrides[max(above, key=len)]}"
+        inside = " ".join(f"-S {o}" for k, o in self.overrides.items() if k[: len(key)] == key)
         if inside and key not in self.lines:  # the key is in the document only because of the overrides
-            return ", ".join(inside)
+            return f"{self.path} {inside}"
         line = _line_of(self.lines, key)
         where = f"{self.path}:{line}" if line else str(self.path)
-        return f"{where} with {', '.join(inside)}" if inside else where
+        return f"{where} with {inside}" if inside else where
 
 
 def _override(document: dict, override: str, origin: _Origin) -> None:
