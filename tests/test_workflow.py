@@ -420,17 +420,28 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             ":6: stages.a.params.agent: not a group of parameters (got 3), so override 'a.agent.seed=1'",
         ),
         (
-            "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    params:\n"
+            "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    needs: [a]\n    params:\n"
             "      episodes: [{goal: 3}]\n",
             [],
-            ":7: stages.d.params.episodes: episode 0: reset option goal=3 is outside [-1.0, 1.0] rad",
+            ":8: stages.d.params.episodes: episode 0: reset option goal=3 is outside [-1.0, 1.0] rad",
         ),
         (
-            "name: x\nstages:\n  d:\n    kind: deploy\n    params: {episodes: [{goal: 0.3}, {goal: -0.3}]}\n"
+            "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    needs: [a]\n"
+            "    params: {episodes: [{goal: 0.3}, {goal: -0.3}]}\n"
             "  e:\n    kind: explain\n    needs: [d]\n    params:\n      explained_episode: 2\n",
             [],
-            ":10: stages.e.params.explained_episode: episode 2 is not among the 2 episodes (0-1) of deploy "
+            ":12: stages.e.params.explained_episode: episode 2 is not among the 2 episodes (0-1) of deploy "
             "stage 'd'",
+        ),
+        (  # a stage runs on the output of a stage of another kind (kinds.StageKind.needs)
+            "name: x\nstages:\n  a: {kind: train}\n  e:\n    kind: explain\n    needs: [a]\n",
+            [],
+            ":6: stages.e.needs: the explain stage needs a deploy stage (add one to its needs)",
+        ),
+        (
+            "name: x\nstages:\n  d: {kind: deploy}\n",
+            [],
+            ":3: stages.d.needs: the deploy stage needs a train stage",
         ),
     ],
 )

@@ -13,7 +13,7 @@ from envs.hardware.sim import hardware_env
 from lever_flow import review, tracking
 from lever_flow.agent.train import Agent
 from lever_flow.episodes import EpisodeRecord, run_episode
-from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
+from lever_flow.workflow.kinds import KINDS, Upstream, needed_upstream
 from lever_flow.workflow.loader import WorkflowError
 from lever_flow.workflow.schema import DeployParams
 
@@ -22,9 +22,7 @@ EMULATOR_LOG = "emulator.log"  # what the emulator said (torque changes, faults)
 
 def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str, float]:
     """Run the episodes inside the active MLflow run and log them under ``episodes/``."""
-    source = upstream_of_kind(upstream, "train")
-    if source is None:
-        raise WorkflowError("a deploy stage needs a train stage (the policy it deploys)")
+    source = needed_upstream("deploy", upstream)
     with tempfile.TemporaryDirectory() as workdir:
         checkpoint = mlflow.artifacts.download_artifacts(
             run_id=source.run_id, artifact_path=KINDS["train"].output, dst_path=workdir

@@ -17,7 +17,7 @@ from lever_flow.agent.train import Agent
 from lever_flow.episodes import plain_json
 from lever_flow.explain_rerun import save_recording
 from lever_flow.review import DEPLOY_EPISODES_DIR, load_episodes, recording_id
-from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
+from lever_flow.workflow.kinds import KINDS, Upstream, needed_upstream
 from lever_flow.workflow.loader import WorkflowError
 from lever_flow.workflow.schema import ExplainParams
 
@@ -30,9 +30,7 @@ CHECKS = "checks.json"  # which deploy run and episode were explained, and the c
 
 def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[str, float]:
     """Explain one episode of the upstream deploy stage inside the active MLflow run."""
-    deploy = upstream_of_kind(upstream, "deploy")
-    if deploy is None:
-        raise WorkflowError("the explain stage needs a deploy stage (add it to the stage's needs)")
+    deploy = needed_upstream("explain", upstream)
     records = load_episodes(deploy.run_id, DEPLOY_EPISODES_DIR)
     background_episodes = _check_episodes(params, deploy.run_id, len(records))
     train_run = mlflow.get_run(deploy.run_id).data.tags.get(tracking.tag("policy_from"))

@@ -33,6 +33,7 @@ class StageKind:
     runner: str  # "module:function" of the StageRunner
     output: str | None = None  # artefact every finished run of this kind holds for downstream stages
     hardware: bool = False  # always runs, never cached: the world is not a cache
+    needs: str | None = None  # the kind of upstream stage it runs on: a stage of this kind must need one
 
     def load_runner(self) -> StageRunner:
         module, function = self.runner.split(":")
@@ -46,9 +47,13 @@ KINDS: dict[str, StageKind] = {
         "lever_flow.workflow.deploy_stage:run_deploy_stage",
         output="episodes/episodes.json",
         hardware=True,
+        needs="train",  # the policy it deploys
     ),
     "explain": StageKind(
-        ExplainParams, "lever_flow.workflow.explain_stage:run_explain_stage", "explain/shap_values.npz"
+        ExplainParams,
+        "lever_flow.workflow.explain_stage:run_explain_stage",
+        "explain/shap_values.npz",
+        needs="deploy",  # the episodes it explains
     ),
 }
 
@@ -56,3 +61,18 @@ KINDS: dict[str, StageKind] = {
 def upstream_of_kind(upstream: list[Upstream], kind: str) -> Upstream | None:
     """The first needed stage of ``kind`` (needs are in the order the workflow file lists them)."""
     return next((u for u in upstream if u.kind == kind), None)
+
+
+def unmet_need(kind: str) -> str:
+    """Why a stage of ``kind`` that needs no stage of the kind it runs on cannot run."""
+    return f"the {kind} stage needs a {KINDS[kind].needs} stage (add one to its needs)"
+
+
+def needed_upstream(kind: str, upstream: list[Upstream]) -> Upstream:
+    """The upstream stage a stage of ``kind`` runs on: the first of the kind ``StageKind.needs`` says."""
+    found = upstream_of_kind(upstream, KINDS[kind].needs)
+    if found is None:  # the loader refuses such a workflow; a runner called on its own still says why
+        from lever_flow.workflow.loader import WorkflowError  # the loader imports this module
+
+        raise WorkflowError(unmet_need(kind))
+    return found

@@ -10,7 +10,7 @@ from typing import Any
 import pydantic
 import yaml
 
-from lever_flow.workflow.kinds import KINDS
+from lever_flow.workflow.kinds import KINDS, unmet_need
 from lever_flow.workflow.schema import Workflow
 
 Key = tuple[str, ...]
@@ -160,6 +160,7 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
     if not isinstance(document, dict):
         raise WorkflowError(f"{path}: a workflow is a mapping with 'name' and 'stages'")
     workflow = _validated(origin, document)  # the file's own structure: overrides only set params
+    _check_needed_kinds(origin, workflow)
     for override in overrides:
         _override(document, override, origin)
     if overrides:
@@ -176,6 +177,20 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
             params[name] = stage.params
     _check_explained_episodes(origin, workflow, params)
     return LoadedWorkflow(path, workflow, params, document)
+
+
+def _check_needed_kinds(origin: _Origin, workflow: Workflow) -> None:
+    """A stage needs a stage of the kind it runs on (``StageKind.needs``): refused here, with the line,
+    rather than after the stages before it have trained."""
+    for name, stage in workflow.stages.items():
+        kind = KINDS.get(stage.kind)
+        if (
+            kind is not None
+            and kind.needs
+            and kind.needs not in [workflow.stages[n].kind for n in stage.needs]
+        ):
+            key = ("stages", name, "needs")  # or the stage's line, if it has no needs
+            raise WorkflowError(f"{origin.where(key)}: {'.'.join(key)}: {unmet_need(stage.kind)}")
 
 
 def _check_explained_episodes(origin: _Origin, workflow: Workflow, params: dict) -> None:
