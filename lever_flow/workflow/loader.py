@@ -183,12 +183,8 @@ def _check_needed_kinds(origin: _Origin, workflow: Workflow) -> None:
     """A stage needs a stage of the kind it runs on (``StageKind.needs``): refused here, with the line,
     rather than after the stages before it have trained."""
     for name, stage in workflow.stages.items():
-        kind = KINDS.get(stage.kind)
-        if (
-            kind is not None
-            and kind.needs
-            and kind.needs not in [workflow.stages[n].kind for n in stage.needs]
-        ):
+        needed = KINDS[stage.kind].needs if stage.kind in KINDS else None
+        if needed and needed not in [workflow.stages[n].kind for n in stage.needs]:
             key = ("stages", name, "needs")  # or the stage's line, if it has no needs
             raise WorkflowError(f"{origin.where(key)}: {'.'.join(key)}: {unmet_need(stage.kind)}")
 
