@@ -232,6 +232,13 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def _interrupted(error, then: str) -> None:
+    """Ctrl-C in a workflow run: what it stopped, and ``then``, how to go on."""
+    stage = f"stage {error.stage}, " if error.stage else ""
+    typer.echo(f"interrupted: workflow run {error.run_id} ({stage}marked KILLED); {then}", err=True)
+    raise typer.Exit(130)
+
+
 @app.command()
 def run(
     file: Annotated[str, typer.Argument(help="Workflow YAML, e.g. workflows/paper.yaml.")],
@@ -248,8 +255,15 @@ def run(
     tracking_uri: DefaultTrackingUri = None,
 ) -> None:
     """Run a workflow; prints the workflow's MLflow run id."""
-    from lever_flow.workflow.engine import run_workflow
+    import shlex
+
+    from lever_flow.workflow.engine import Interrupted, StageFailed, run_workflow
     from lever_flow.workflow.loader import WorkflowError, load_workflow
+
+    def resume_line(run_id: str) -> str:  # the same file and parameters: --resume refuses others
+        again = ["lever-flow", "run", file, *[arg for value in set_ or () for arg in ("-S", value)]]
+        again += ["--tracking-uri", tracking_uri] if tracking_uri else []
+        return f"`{shlex.join([*again, '--resume', run_id])}` keeps its finished stages and runs the rest"
 
     try:
         loaded = load_workflow(file, tuple(set_ or ()))
@@ -262,8 +276,12 @@ def run(
         run_id = run_workflow(
             loaded, force=tuple(force or ()), tracking_uri=tracking_uri, resume_run_id=resume, echo=typer.echo
         )
+    except StageFailed as error:
+        _fail(f"{error} (workflow run {error.run_id}; {resume_line(error.run_id)})")
     except WorkflowError as error:
         _fail(str(error))
+    except Interrupted as error:
+        _interrupted(error, resume_line(error.run_id))
     typer.echo(f"workflow run {run_id}")
 
 
@@ -340,7 +358,9 @@ def stage(
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
 ) -> None:
     """Run one stage of an existing workflow run again, on its upstream stages' artefacts."""
-    from lever_flow.workflow.engine import run_workflow, workflow_of_run
+    import shlex
+
+    from lever_flow.workflow.engine import Interrupted, run_workflow, workflow_of_run
     from lever_flow.workflow.loader import WorkflowError
 
     try:
@@ -348,6 +368,10 @@ def stage(
         run_workflow(loaded, tracking_uri=tracking_uri, resume_run_id=run_id, only=name, echo=typer.echo)
     except WorkflowError as error:
         _fail(str(error))
+    except Interrupted as error:
+        again = ["lever-flow", "stage", name, "--run-id", run_id, *[a for v in set_ or () for a in ("-S", v)]]
+        again += ["--tracking-uri", tracking_uri] if tracking_uri else []
+        _interrupted(error, f"`{shlex.join(again)}` runs it again")
     typer.echo(f"workflow run {run_id}")
 
 

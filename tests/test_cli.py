@@ -287,3 +287,56 @@ def test_view_refuses_an_episode_of_an_explain_stage(smoke):
     cwd, run_id = smoke
     said = one_error_line(run_in(cwd, "view", run_id, "--stage", "explain", "--episode", "5", "--no-viewer"))
     assert said.startswith("error: --episode 5: an explain stage shows the episode it explained (episodes/")
+
+
+def test_ctrl_c_in_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    workflow = subprocess.Popen(
+        [str(BIN / "lever-flow"), "run", str(SMOKE), "-S", "pretrain.agent.seed=2"],
+        cwd=tmp_path,
+        env=clean,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's Ctrl-C
+    )
+    for line in workflow.stdout:  # pretrain done, finetune started
+        if line.startswith("finetune: running"):
+            break
+    workflow.send_signal(signal.SIGINT)
+    out, err = workflow.communicate(timeout=60)
+    assert workflow.returncode == 130 and "Traceback" not in err, err
+    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    (parent,) = c.search_runs(["1"], "tags.`lever_flow.workflow` = 'smoke'")
+    run_id = parent.info.run_id
+    stages = {
+        r.data.tags["lever_flow.stage"]: r.info.status
+        for r in c.search_runs(["1"], "tags.`lever_flow.stage` != ''")
+    }
+    assert (parent.info.status, stages) == ("KILLED", {"pretrain": "FINISHED", "finetune": "KILLED"})
+    resume = f"lever-flow run {SMOKE} -S pretrain.agent.seed=2 --resume {run_id}"
+    assert err.strip().splitlines()[-1] == (  # after MLflow's and training's progress
+        f"interrupted: workflow run {run_id} (stage finetune, marked KILLED); `{resume}` keeps its finished "
+        "stages and runs the rest"
+    )
+    resumed = run_in(tmp_path, *resume.split()[1:])  # what it says it does
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert resumed.stdout.startswith("pretrain: finished earlier in this workflow run")
+    assert c.get_run(run_id).info.status == "FINISHED"
+
+
+def test_a_failed_run_names_the_workflow_run_and_how_to_resume_it(tmp_path):
+    no_arm = ("-S", "deploy.emulate=false", "-S", "deploy.hardware.dynamixel_port=/dev/ttyNOTHERE")
+    result = run_in(tmp_path, "run", SMOKE, *no_arm)
+    said = result.stderr.strip().splitlines()[-1]  # after MLflow's and training's progress
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    run_id = said.split("(workflow run ")[-1].split(";")[0]
+    resume = f"lever-flow run {SMOKE} {' '.join(no_arm)} --resume {run_id}"
+    assert said.startswith("error: deploy: servo bus (U2D2): no serial port /dev/ttyNOTHERE"), said
+    assert said.endswith(f" (workflow run {run_id}; `{resume}` keeps its finished stages and runs the rest)")
+    resumed = run_in(tmp_path, *resume.split()[1:])  # what it says it does: deploy fails again, alone
+    assert resumed.returncode == 2 and resumed.stderr.strip().splitlines()[-1] == said, resumed.stderr
+    kept = [line.split(":")[0] for line in resumed.stdout.splitlines() if "finished earlier" in line]
+    assert kept == ["pretrain", "finetune"], resumed.stdout

@@ -21,6 +21,22 @@ WORKFLOW_ARTEFACT = "workflow.yaml"  # the resolved workflow, logged on the work
 ERROR_TAG = tracking.tag("error")  # why a workflow run failed, in one line
 
 
+class StageFailed(WorkflowError):
+    """A stage's ``WorkflowError``, with the workflow run (marked FAILED) and the stage it stopped."""
+
+    def __init__(self, message: str, run_id: str, stage: str | None):
+        super().__init__(message)
+        self.run_id, self.stage = run_id, stage
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with the workflow run (marked KILLED) and the stage it stopped."""
+
+    def __init__(self, run_id: str, stage: str | None):
+        super().__init__()
+        self.run_id, self.stage = run_id, stage
+
+
 @dataclass
 class StageOutcome:
     name: str
@@ -130,7 +146,7 @@ def run_workflow(
     ``resume_run_id`` continues that workflow run: stages it finished are kept, the rest run. With
     ``only``, just that stage runs (again) inside the given workflow run, on its upstream stages' results.
     ``tags`` go on a new workflow run (a sweep's, for instance). A run that fails records its error in the
-    tag ``lever_flow.error``.
+    tag ``lever_flow.error``; a ``WorkflowError`` then comes as ``StageFailed``, Ctrl-C as ``Interrupted``.
     """
     workflow = loaded.workflow
     for name in (*force, *([only] if only else [])):
@@ -175,6 +191,7 @@ def run_workflow(
                 **(tags or {}),
             },
         )
+    current = None  # the stage running
     try:
         if resume_run_id is None:
             mlflow.log_text(yaml.safe_dump(loaded.document, sort_keys=False), WORKFLOW_ARTEFACT)
@@ -204,29 +221,35 @@ def run_workflow(
             cached = None
             if name not in force and name != only and not KINDS[stage.kind].hardware:
                 cached = _cached_run(experiment_id, name, hashes[name])
-            with mlflow.start_run(
-                experiment_id=experiment_id, run_name=name, nested=True, tags=tags
-            ) as child:
-                mlflow.log_params(tracking.flatten(_plain(params), name))
-                for need in upstream:  # lineage: which run each input came from
-                    mlflow.set_tag(tracking.tag(f"upstream.{need.stage}"), need.run_id)
-                if cached is not None:
-                    mlflow.set_tag(tracking.tag("cached_from"), cached)
-                    echo(f"{name}: cached (run {cached})")
-                    outcomes[name] = StageOutcome(name, cached, True, mlflow.get_run(cached).data.metrics)
-                    continue
+            # not `with`: it would mark the run FAILED on Ctrl-C too; below, both end it as the parent
+            current, child = (
+                name,
+                mlflow.start_run(experiment_id=experiment_id, run_name=name, nested=True, tags=tags),
+            )
+            mlflow.log_params(tracking.flatten(_plain(params), name))
+            for need in upstream:  # lineage: which run each input came from
+                mlflow.set_tag(tracking.tag(f"upstream.{need.stage}"), need.run_id)
+            if cached is not None:
+                mlflow.set_tag(tracking.tag("cached_from"), cached)
+                echo(f"{name}: cached (run {cached})")
+                outcomes[name] = StageOutcome(name, cached, True, mlflow.get_run(cached).data.metrics)
+            else:
                 echo(f"{name}: running ({stage.kind}, run {child.info.run_id})")
                 metrics = _stage_runner(stage.kind)(params, upstream)
                 outcomes[name] = StageOutcome(name, child.info.run_id, False, metrics)
                 echo(f"{name}: done " + " ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
+            mlflow.end_run()
+            current = None
         mlflow.end_run()
     except KeyboardInterrupt:
         mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, "interrupted")
         _end_all(RunStatus.to_string(RunStatus.KILLED))
-        raise
+        raise Interrupted(parent.info.run_id, current) from None
     except BaseException as error:
         mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, error_line(error))
         _end_all(RunStatus.to_string(RunStatus.FAILED))
+        if isinstance(error, WorkflowError):
+            raise StageFailed(str(error), parent.info.run_id, current) from None
         raise
     return parent.info.run_id
 
