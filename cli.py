@@ -106,17 +106,16 @@ def train(
         int | None,
         typer.Option(
             min=1,
-            help="Epochs of 30 episodes in all (the paper: 50) [default: 50; with --resume, the "
-            "checkpoint's].",
+            help="Epochs of 30 episodes in all (default: 50, the paper's; with --resume, the checkpoint's).",
         ),
     ] = None,
     seed: Annotated[
-        int | None, typer.Option(min=0, help="Seed of networks, exploration and episodes [default: 0].")
+        int | None, typer.Option(min=0, help="Seed of networks, exploration and episodes (default: 0).")
     ] = None,
     algorithm: Annotated[
-        Algorithm | None, typer.Option(help="DDPG as in the paper, or TD3 [default: ddpg].")
+        Algorithm | None, typer.Option(help="DDPG as in the paper, or TD3 (default: ddpg).")
     ] = None,
-    lr: Annotated[float | None, typer.Option(help="Actor and critic learning rate [default: 1e-3].")] = None,
+    lr: Annotated[float | None, typer.Option(help="Actor and critic learning rate (default: 1e-3).")] = None,
     randomize: Annotated[bool, typer.Option(help="Dynamics randomisation (MuJoCo only).")] = False,
     checkpoint: Annotated[
         str, typer.Option(help="Where to write the checkpoint after every epoch.")
@@ -421,10 +420,12 @@ def emulate(
         ),
     ] = None,
     adc_zero: Annotated[
-        float | None, typer.Option(help="Lever calibration: the reading at upright [default: the config's].")
+        float | None,
+        typer.Option(help="Lever calibration: the reading at upright (default: the hardware config's)."),
     ] = None,
     rad_per_count: Annotated[
-        float | None, typer.Option(help="Lever calibration: rad per ADC count [default: the config's].")
+        float | None,
+        typer.Option(help="Lever calibration: rad per ADC count (default: the hardware config's)."),
     ] = None,
 ) -> None:
     """Emulate the arm's servo bus and lever sensor on two pseudo-terminals, MuJoCo behind them.
@@ -476,7 +477,7 @@ def emulate(
 def view(
     run_id: Annotated[str, typer.Argument(help="A workflow run, or one stage's run.")],
     stage: Annotated[
-        str | None, typer.Option(help="Stage of a workflow run [default: the last with recordings].")
+        str | None, typer.Option(help="Stage of a workflow run (default: the last with recordings).")
     ] = None,
     episode: Annotated[
         int | None,

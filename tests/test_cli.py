@@ -340,3 +340,23 @@ def test_a_failed_run_names_the_workflow_run_and_how_to_resume_it(tmp_path):
     assert resumed.returncode == 2 and resumed.stderr.strip().splitlines()[-1] == said, resumed.stderr
     kept = [line.split(":")[0] for line in resumed.stdout.splitlines() if "finished earlier" in line]
     assert kept == ["pretrain", "finetune"], resumed.stdout
+
+
+@pytest.mark.parametrize(
+    ("command", "defaults"),
+    [
+        ("train", ["(default: 50, the paper's;", "(default: 0).", "(default: ddpg).", "(default: 1e-3)."]),
+        ("emulate", ["upright (default: the hardware config's).", "count (default: the hardware config's)."]),
+        ("view", ["(default: the last with recordings).", "(default: 0; an explain stage"]),
+    ],
+)
+def test_help_shows_the_defaults_that_options_without_one_name(command, defaults):
+    result = subprocess.run(
+        [str(BIN / "lever-flow"), command, "--help"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "COLUMNS": "200"},  # one line per option
+    )
+    assert result.returncode == 0, result.stderr
+    assert all(default in result.stdout for default in defaults), result.stdout
+    assert " .  " not in result.stdout  # what rich leaves of a help text's own "[default: ...]"
