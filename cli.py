@@ -65,6 +65,8 @@ def oracle(
     gui: Annotated[bool, typer.Option(help="Show the simulator's window (needs a display).")] = False,
 ) -> None:
     """Roll out the scripted oracle and print each episode's final lever-angle error."""
+    import os
+
     from envs import env_class
     from envs.oracle import OracleController, rollout
     from envs.randomization import DynamicsRandomization
@@ -72,6 +74,8 @@ def oracle(
 
     if randomize and backend is not Backend.mujoco:
         raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
+    if gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):  # else a silent exit 1
+        _fail("--gui needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set)")
     config = TaskConfig(randomization=DynamicsRandomization(enabled=randomize))
     env = env_class(backend.value)(config, render_mode="human" if gui else None)
     controller = OracleController(env.config)
@@ -90,7 +94,8 @@ def oracle(
     finally:
         env.close()
     typer.echo(
-        f"success rate {successes / episodes:.2f} over {episodes} episodes (threshold {threshold} rad)"
+        f"success rate {successes / episodes:.2f} over {episodes} episode{'s' if episodes > 1 else ''} "
+        f"(threshold {threshold} rad)"
     )
 
 
@@ -512,7 +517,14 @@ def view(
             f"--episode {episode}: an explain stage shows the episode it explained ({replay} of run "
             f"{replay_run}); view its deploy stage for the others"
         )
-    paths = [mlflow.artifacts.download_artifacts(run_id=r, artifact_path=a) for r, a in recordings]
+    # a cache, not temporary directories: the viewer replaces this process, which cannot clean up after it
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lever-flow" / "recordings"
+    paths = [
+        mlflow.artifacts.download_artifacts(
+            run_id=r, artifact_path=a, dst_path=str(cache / r / Path(a).parent)
+        )
+        for r, a in recordings
+    ]
     for path in paths:
         typer.echo(path)
     if viewer and (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):

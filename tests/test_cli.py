@@ -360,3 +360,30 @@ def test_help_shows_the_defaults_that_options_without_one_name(command, defaults
     assert result.returncode == 0, result.stderr
     assert all(default in result.stdout for default in defaults), result.stdout
     assert " .  " not in result.stdout  # what rich leaves of a help text's own "[default: ...]"
+
+
+def test_oracle_over_one_episode_says_episode():
+    result = run("oracle", "--episodes", "1")
+    assert result.returncode == 0, result.stderr
+    assert " over 1 episode (threshold" in result.stdout.splitlines()[-1], result.stdout
+
+
+def test_oracle_gui_without_a_display_says_it_needs_one(tmp_path):
+    no_display = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    result = subprocess.run(
+        [str(BIN / "lever-flow"), "oracle", "--gui"], capture_output=True, text=True, env=no_display
+    )
+    assert (
+        one_error_line(result) == "error: --gui needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    )
+
+
+def test_view_keeps_recordings_in_a_cache_not_a_new_temporary_directory_each_time(smoke, tmp_path):
+    cwd, run_id = smoke
+    cache = tmp_path / "cache"
+    for _ in range(2):  # the second view reuses the first's place
+        result = run_in(cwd, "view", run_id, "--no-viewer", env={"XDG_CACHE_HOME": str(cache)})
+        assert result.returncode == 0, result.stderr
+        (path,) = (Path(line) for line in result.stdout.splitlines())
+        assert path.is_file() and path.is_relative_to(cache / "lever-flow" / "recordings"), path
+    assert len(list(cache.rglob("*.rrd"))) == 1
