@@ -115,10 +115,14 @@ def test_explain_params_refuse_an_episode_both_explained_and_in_the_background()
 
 # --- the stage, on a temporary MLflow store ---------------------------------------------------------------
 
+# The deploy stage declares ten episodes and its run recorded the paper's five: what the explain stage
+# checks at load time (the declared ones) and at run time (the recorded ones) differ.
+DECLARED = 10
 WORKFLOW = {
     "name": "explain-test",
     "stages": {
-        "deploy": {"kind": "deploy", "params": {}},
+        "train": {"kind": "train"},
+        "deploy": {"kind": "deploy", "needs": ["train"], "params": {"episodes": [{"goal": 0.3}] * DECLARED}},
         "explain": {
             "kind": "explain",
             "needs": ["deploy"],
@@ -269,11 +273,6 @@ def test_the_attributions_are_a_valid_rerun_recording_of_the_explained_episode(s
     assert entity_path("gripper", "lever_angle") in printed.stdout
 
 
-# the deploy stage declared with more episodes than its run recorded (an override of it when the explain
-# stage runs again): the workflow loads, and the explain stage finds out from the run
-MORE_DECLARED = "deploy.episodes=[" + ", ".join(["{goal: 0.3}"] * 10) + "]"
-
-
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
@@ -289,7 +288,7 @@ def test_an_episode_index_the_deploy_run_lacks_fails_the_run_before_anything_is_
 ):
     before = len(_explain_runs(store))
     with pytest.raises(WorkflowError, match=message.format(deploy=store["deploy"])):
-        _explain(store, MORE_DECLARED, *overrides)
+        _explain(store, *overrides)  # beyond the five recorded, among the ten declared: it loads
     runs = _explain_runs(store)
     assert len(runs) == before + 1
     failed = runs[0]
@@ -321,15 +320,17 @@ def test_the_stage_command_says_a_bad_index_in_one_line_and_exits_2(store):
     from cli import app
 
     args = ["stage", "explain", "--run-id", store["parent"], "--tracking-uri", store["uri"]]
-    result = CliRunner().invoke(app, [*args, "-S", MORE_DECLARED, "-S", "explain.explained_episode=5"])
+    result = CliRunner().invoke(app, [*args, "-S", "explain.explained_episode=5"])
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert result.exit_code == 2 and len(lines) == 1, result.output
     assert f"explained_episode 5: deploy run {store['deploy']} has episodes 0-4" in lines[0]
     assert _explain_runs(store)[0].info.status == "FAILED"
     before = len(_explain_runs(store))
-    result = CliRunner().invoke(app, [*args, "-S", "explain.explained_episode=5"])
+    result = CliRunner().invoke(app, [*args, "-S", f"explain.explained_episode={DECLARED}"])
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert result.exit_code == 2 and len(lines) == 1, result.output
     assert f"<workflow run {store['parent']}>/workflow.yaml" in lines[0]
-    assert "episode 5 is not among the 5 episodes (0-4) of deploy stage 'deploy'" in lines[0]
+    assert (
+        f"episode {DECLARED} is not among the {DECLARED} episodes (0-9) of deploy stage 'deploy'" in lines[0]
+    )
     assert len(_explain_runs(store)) == before  # refused before a run started

@@ -222,18 +222,19 @@ def test_rerunning_a_sweep_redoes_only_what_failed(swept):
 
 
 def test_a_sweep_on_a_local_ray_runs_its_variants_as_tasks(tmp_path):
-    # randomised dynamics train in MuJoCo; PyBullet refuses them when its stage builds the env
-    grid = ("-S", "pretrain.backend=mujoco,pybullet", "-S", "pretrain.task.randomization.enabled=true")
-    result = lever_flow(tmp_path, "sweep", tiny(tmp_path, PRETRAIN), *grid, "--executor", "ray")
+    # the emulated deploy finishes; the one on a serial port that is not there fails as it starts
+    grid = ("-S", "deploy.emulate=true,false")
+    result = lever_flow(tmp_path, "sweep", tiny(tmp_path), *grid, "--executor", "ray")
     assert result.returncode == 1, result.stderr[-2000:]
     assert "2 runs submitted to Ray (2 CPUs, 1 a run)" in result.stdout
-    assert error_lines(result) == [
-        "error: 1 of 2 runs failed: pretrain.backend=pybullet seed 0: ValueError: "
-        "randomization.enabled: dynamics randomisation needs the MuJoCo back-end"
-    ]
+    [line] = error_lines(result)
+    assert line.startswith(
+        "error: 1 of 2 runs failed: deploy.emulate=false seed 0: deploy: servo bus (U2D2): "
+        "no serial port /dev/ttyNOTHERE"
+    ), line
     runs = {r.data.tags["lever_flow.variant"]: r for r in sweep_runs(tmp_path, sweep_id_of(result))}
-    assert runs["pretrain.backend=mujoco"].info.status == "FINISHED"  # two writers, one sqlite store
-    assert runs["pretrain.backend=pybullet"].info.status == "FAILED"
+    assert runs["deploy.emulate=true"].info.status == "FINISHED"  # two writers, one sqlite store
+    assert runs["deploy.emulate=false"].info.status == "FAILED"
     stages = [r for r in runs_of(tmp_path) if r.data.tags.get("lever_flow.stage") == "pretrain"]
     assert {r.data.params["pretrain.agent.torch_threads"] for r in stages} == {"1"}  # its share of CPUs
     assert "RUNNING" not in {r.info.status for r in runs_of(tmp_path)}
