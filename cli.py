@@ -254,7 +254,10 @@ def run(
         list[str] | None, typer.Option(help="Re-run STAGE even if a cached run matches.")
     ] = None,
     resume: Annotated[
-        str | None, typer.Option(help="Continue workflow run RUN_ID from its first unfinished stage.")
+        str | None,
+        typer.Option(
+            help="Continue workflow run RUN_ID: keep its finished stages, run the rest (same parameters)."
+        ),
     ] = None,
     tracking_uri: DefaultTrackingUri = None,
 ) -> None:

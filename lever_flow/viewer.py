@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import mlflow
 
 from lever_flow import tracking
@@ -27,12 +25,6 @@ def _recordings(run_id: str) -> tuple[str, list[str]] | None:
     return None
 
 
-def _missing_sqlite_store(uri: str) -> bool:
-    """A SQLite store that does not exist yet (MLflow would create it just to find nothing)."""
-    prefix = "sqlite:///"
-    return uri.startswith(prefix) and not Path(uri.removeprefix(prefix)).is_file()
-
-
 def _explanation(run_id: str) -> list[tuple[str, str]] | None:
     """An explain run's attributions recording and the replay of the episode it explains (one recording id:
     Rerun opens them as one), or None for a run of another kind."""
@@ -52,7 +44,7 @@ def find_recordings(run_id: str, stage: str | None = None, episode: int = 0) -> 
     """(run id, artefact path) of the recordings to open: episode ``episode``'s, or for an explain stage the
     explained episode's replay and its attributions. ``run_id`` is a stage run or a workflow run; of a
     workflow run, ``stage`` picks the stage (default: the last finished stage with episode recordings)."""
-    if _missing_sqlite_store(mlflow.get_tracking_uri()):
+    if tracking.missing_sqlite_store(mlflow.get_tracking_uri()):
         raise RecordingNotFound(f"no run {run_id!r}: there is no MLflow store at {mlflow.get_tracking_uri()}")
     try:
         run = mlflow.get_run(run_id)

@@ -12,3 +12,15 @@ def env(request):
     env = BACKENDS[request.param]()
     yield env
     env.close()
+
+
+@pytest.fixture(scope="session")
+def smoke(tmp_path_factory):
+    """One smoke workflow run (pretrain seed 3) in a store of its own, shared by the CLI's and the workflow's
+    checks (the CLI's only read it): its directory, the workflow run's id and the finished command."""
+    from test_workflow import SMOKE, lever_flow
+
+    cwd = tmp_path_factory.mktemp("smoke")
+    result = lever_flow(cwd, "run", str(SMOKE), "-S", "pretrain.agent.seed=3")
+    assert result.returncode == 0, result.stderr[-2000:]
+    return cwd, result.stdout.strip().splitlines()[-1].split()[-1], result

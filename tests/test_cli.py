@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_sweep import PRETRAIN, tiny
 
 BIN = Path(sys.executable).parent
 
@@ -254,47 +255,54 @@ def test_ui_on_a_port_in_use_says_so_in_one_line(tmp_path):
     assert said.startswith(f"error: --port {port}: cannot serve on 127.0.0.1:{port} (Address already in use)")
 
 
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    """One smoke workflow run in a store of its own: its directory and the workflow run's id."""
-    cwd = tmp_path_factory.mktemp("smoke")
-    result = run_in(cwd, "run", SMOKE)
-    assert result.returncode == 0, result.stderr[-2000:]
-    return cwd, result.stdout.strip().splitlines()[-1].split()[-1]
-
-
 def test_a_resumed_run_refuses_parameters_other_than_those_it_ran_with(smoke):
-    cwd, run_id = smoke
+    cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
     said = one_error_line(run_in(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=5"))
     assert said == (
-        f"error: pretrain.agent.seed=5, but workflow run {run_id} ran with pretrain.agent.seed=0: a resumed "
+        f"error: pretrain.agent.seed=5, but workflow run {run_id} ran with pretrain.agent.seed=3: a resumed "
         "run keeps its parameters (drop the override or edit, or start a new run without --resume)"
     )
-    same = run_in(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=0")
+    same = run_in(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=3")
     assert same.returncode == 0 and same.stdout.splitlines()[-1] == f"workflow run {run_id}", same.stderr
 
 
 def test_a_stage_rerun_refuses_overrides_of_the_stages_it_keeps(smoke):
-    cwd, run_id = smoke
+    cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
     said = one_error_line(run_in(cwd, "stage", "explain", "--run-id", run_id, "-S", "pretrain.agent.seed=5"))
     assert said == (
         f"error: pretrain.agent.seed=5: stage 'pretrain' does not run again (only 'explain' does) and keeps "
-        f"workflow run {run_id}'s pretrain.agent.seed=0; override only explain.*"
+        f"workflow run {run_id}'s pretrain.agent.seed=3; override only explain.*"
     )
 
 
 def test_view_refuses_an_episode_of_an_explain_stage(smoke):
-    cwd, run_id = smoke
+    cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
     said = one_error_line(run_in(cwd, "view", run_id, "--stage", "explain", "--episode", "5", "--no-viewer"))
     assert said.startswith("error: --episode 5: an explain stage shows the episode it explained (episodes/")
+
+
+# a pretrain of seconds, then a fine-tune long enough to be interrupted
+TWO_TRAINS = (
+    PRETRAIN
+    + """\
+  finetune:
+    kind: train
+    needs: [pretrain]
+    params:
+      agent: {epochs: 20, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
+      eval_episodes: 2
+      task: {horizon: 10}
+"""
+)
 
 
 def test_ctrl_c_in_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path):
     from mlflow.tracking import MlflowClient
 
     clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    workflow_file = tiny(tmp_path, TWO_TRAINS)
     workflow = subprocess.Popen(
-        [str(BIN / "lever-flow"), "run", str(SMOKE), "-S", "pretrain.agent.seed=2"],
+        [str(BIN / "lever-flow"), "run", workflow_file, "-S", "pretrain.agent.seed=2"],
         cwd=tmp_path,
         env=clean,
         stdout=subprocess.PIPE,
@@ -309,14 +317,14 @@ def test_ctrl_c_in_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path)
     out, err = workflow.communicate(timeout=60)
     assert workflow.returncode == 130 and "Traceback" not in err, err
     c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
-    (parent,) = c.search_runs(["1"], "tags.`lever_flow.workflow` = 'smoke'")
+    (parent,) = c.search_runs(["1"], "tags.`lever_flow.workflow` = 'tiny'")
     run_id = parent.info.run_id
     stages = {
         r.data.tags["lever_flow.stage"]: r.info.status
         for r in c.search_runs(["1"], "tags.`lever_flow.stage` != ''")
     }
     assert (parent.info.status, stages) == ("KILLED", {"pretrain": "FINISHED", "finetune": "KILLED"})
-    resume = f"lever-flow run {SMOKE} -S pretrain.agent.seed=2 --resume {run_id}"
+    resume = f"lever-flow run {workflow_file} -S pretrain.agent.seed=2 --resume {run_id}"
     assert err.strip().splitlines()[-1] == (  # after MLflow's and training's progress
         f"interrupted: workflow run {run_id} (stage finetune, marked KILLED); `{resume}` keeps its finished "
         "stages and runs the rest"
@@ -328,18 +336,19 @@ def test_ctrl_c_in_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path)
 
 
 def test_a_failed_run_names_the_workflow_run_and_how_to_resume_it(tmp_path):
-    no_arm = ("-S", "deploy.emulate=false", "-S", "deploy.hardware.dynamixel_port=/dev/ttyNOTHERE")
-    result = run_in(tmp_path, "run", SMOKE, *no_arm)
+    no_arm = ("-S", "deploy.emulate=false")  # and its serial port is not there
+    workflow_file = tiny(tmp_path)
+    result = run_in(tmp_path, "run", workflow_file, *no_arm)
     said = result.stderr.strip().splitlines()[-1]  # after MLflow's and training's progress
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
     run_id = said.split("(workflow run ")[-1].split(";")[0]
-    resume = f"lever-flow run {SMOKE} {' '.join(no_arm)} --resume {run_id}"
+    resume = f"lever-flow run {workflow_file} {' '.join(no_arm)} --resume {run_id}"
     assert said.startswith("error: deploy: servo bus (U2D2): no serial port /dev/ttyNOTHERE"), said
     assert said.endswith(f" (workflow run {run_id}; `{resume}` keeps its finished stages and runs the rest)")
     resumed = run_in(tmp_path, *resume.split()[1:])  # what it says it does: deploy fails again, alone
     assert resumed.returncode == 2 and resumed.stderr.strip().splitlines()[-1] == said, resumed.stderr
     kept = [line.split(":")[0] for line in resumed.stdout.splitlines() if "finished earlier" in line]
-    assert kept == ["pretrain", "finetune"], resumed.stdout
+    assert kept == ["pretrain"], resumed.stdout
 
 
 @pytest.mark.parametrize(
@@ -379,7 +388,7 @@ def test_oracle_gui_without_a_display_says_it_needs_one(tmp_path):
 
 
 def test_view_keeps_recordings_in_a_cache_not_a_new_temporary_directory_each_time(smoke, tmp_path):
-    cwd, run_id = smoke
+    cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
     cache = tmp_path / "cache"
     for _ in range(2):  # the second view reuses the first's place
         result = run_in(cwd, "view", run_id, "--no-viewer", env={"XDG_CACHE_HOME": str(cache)})

@@ -50,14 +50,7 @@ def stages_of(cwd: Path, run_id: str) -> dict:
     }
 
 
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    """One smoke workflow run, shared by the checks below."""
-    cwd = tmp_path_factory.mktemp("smoke")
-    result = lever_flow(cwd, "run", str(SMOKE), "-S", "pretrain.agent.seed=3")
-    assert result.returncode == 0, result.stderr[-2000:]
-    run_id = result.stdout.strip().splitlines()[-1].split()[-1]
-    return cwd, run_id, result
+# ``smoke`` (conftest.py): one smoke workflow run, shared by the checks below and the CLI tests
 
 
 def test_the_smoke_workflow_makes_a_parent_run_with_a_child_per_stage(smoke):

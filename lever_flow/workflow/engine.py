@@ -153,8 +153,6 @@ def run_workflow(
         if name not in workflow.stages:
             raise WorkflowError(f"no stage {name!r} in {loaded.path} (stages: {', '.join(workflow.stages)})")
     order = workflow.order()
-    for name in order if only is None else [only]:  # refuse before any run exists, not half-way through
-        _stage_runner(workflow.stages[name].kind)
     tracking.configure(tracking_uri, existing=resume_run_id is not None)
     done: dict[str, str] = {}
     if resume_run_id is not None:
@@ -173,6 +171,10 @@ def run_workflow(
             for need in workflow.stages[name].needs:
                 if need in done:
                     check_output(Upstream(need, workflow.stages[need].kind, done[need]))
+    # refuse before any run exists, not half-way through; after the checks above, which answer in a
+    # second without the runners' imports (torch, TorchRL, SHAP: seconds more)
+    for name in order if only is None else [only]:
+        _stage_runner(workflow.stages[name].kind)
     experiment_id = tracking.experiment_id(workflow.name)
     code = tracking.code_version()
     outcomes: dict[str, StageOutcome] = {}
