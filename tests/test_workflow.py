@@ -438,16 +438,25 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
         ),
     ],
 )
-def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, message):
+def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, content, overrides, message):
+    # in this process (the CLI's app, as a user's shell would reach it but without ~2 s of imports per row;
+    # the tests above and tests/test_cli.py run the console script itself), on the default store in tmp_path
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    monkeypatch.chdir(tmp_path)
+    for name in [name for name in os.environ if name.startswith("MLFLOW_")]:
+        monkeypatch.delenv(name)
     workflow = tmp_path / "bad.yaml"
     workflow.write_text(content)
     args = ["run", str(workflow)]
     for override in overrides:
         args += ["-S", override]
-    result = lever_flow(tmp_path, *args)
-    assert result.returncode == 2, result.stderr
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, (result.exception, result.output)  # an uncaught error would be exit 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and message in lines[0] and "Traceback" not in result.stderr, result.stderr
+    assert len(lines) == 1 and message in lines[0] and result.stdout == "", result.output
     assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
 
 
