@@ -75,6 +75,22 @@ class TaskConfig:
     grasp_start_probability: float = 0.0  # episodes without a "start" option that start grasping
     randomization: DynamicsRandomization = DynamicsRandomization()  # off unless enabled
 
+    def __post_init__(self):
+        for name in ("horizon", "control_period", "action_scale", "success_threshold", "angle_range"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        if not 0 <= self.min_start_goal_gap < 2 * self.angle_range:  # else no start and goal could be drawn
+            raise ValueError(
+                f"min_start_goal_gap={self.min_start_goal_gap} must be at least 0 and less than "
+                f"2 x angle_range={self.angle_range}"
+            )
+        for name in ("lever_distance", "lever_bearing"):
+            low, high = getattr(self, name)
+            if not low <= high:
+                raise ValueError(f"{name}={getattr(self, name)} must be (low, high) with low <= high")
+        if not 0 <= self.grasp_start_probability <= 1:
+            raise ValueError(f"grasp_start_probability={self.grasp_start_probability} must be in [0, 1]")
+
 
 @dataclass(frozen=True)
 class Episode:

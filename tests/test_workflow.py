@@ -426,6 +426,12 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             ":12: stages.e.params.explained_episode: episode 2 is not among the 2 episodes (0-1) of deploy "
             "stage 'd'",
         ),
+        (  # a task no episode can be drawn from: rejection sampling of start and goal would never end
+            "name: x\nstages:\n  a:\n    kind: train\n    params:\n      task: {min_start_goal_gap: 2.5}\n",
+            [],
+            "stages.a.params.task: min_start_goal_gap=2.5 must be at least 0 and less than 2 x angle_range",
+        ),
+        ("name: x\nstages:\n  a: {kind: train}\n", ["a.task.horizon=0"], "task: horizon=0 must be positive"),
         (  # a stage runs on the output of a stage of another kind (kinds.StageKind.needs)
             "name: x\nstages:\n  a: {kind: train}\n  e:\n    kind: explain\n    needs: [a]\n",
             [],
