@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shlex
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -236,6 +237,12 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def _command(*args: str, overrides: list[str] | None, tracking_uri: str | None) -> str:
+    """``lever-flow ARGS`` with this command's ``-S`` overrides and tracking URI, quoted for a shell."""
+    line = ["lever-flow", *args, *[arg for value in overrides or () for arg in ("-S", value)]]
+    return shlex.join(line + (["--tracking-uri", tracking_uri] if tracking_uri else []))
+
+
 def _interrupted(error, then: str) -> None:
     """Ctrl-C in a workflow run: what it stopped, and ``then``, how to go on."""
     stage = f"stage {error.stage}, " if error.stage else ""
@@ -262,15 +269,12 @@ def run(
     tracking_uri: DefaultTrackingUri = None,
 ) -> None:
     """Run a workflow; prints the workflow's MLflow run id."""
-    import shlex
-
     from lever_flow.workflow.engine import Interrupted, StageFailed, run_workflow
     from lever_flow.workflow.loader import WorkflowError, load_workflow
 
     def resume_line(run_id: str) -> str:  # the same file and parameters: --resume refuses others
-        again = ["lever-flow", "run", file, *[arg for value in set_ or () for arg in ("-S", value)]]
-        again += ["--tracking-uri", tracking_uri] if tracking_uri else []
-        return f"`{shlex.join([*again, '--resume', run_id])}` keeps its finished stages and runs the rest"
+        again = _command("run", file, overrides=set_, tracking_uri=tracking_uri)
+        return f"`{again} --resume {run_id}` keeps its finished stages and runs the rest"
 
     try:
         loaded = load_workflow(file, tuple(set_ or ()))
@@ -365,8 +369,6 @@ def stage(
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
 ) -> None:
     """Run one stage of an existing workflow run again, on its upstream stages' artefacts."""
-    import shlex
-
     from lever_flow.workflow.engine import Interrupted, run_workflow, workflow_of_run
     from lever_flow.workflow.loader import WorkflowError
 
@@ -376,9 +378,8 @@ def stage(
     except WorkflowError as error:
         _fail(str(error))
     except Interrupted as error:
-        again = ["lever-flow", "stage", name, "--run-id", run_id, *[a for v in set_ or () for a in ("-S", v)]]
-        again += ["--tracking-uri", tracking_uri] if tracking_uri else []
-        _interrupted(error, f"`{shlex.join(again)}` runs it again")
+        again = _command("stage", name, "--run-id", run_id, overrides=set_, tracking_uri=tracking_uri)
+        _interrupted(error, f"`{again}` runs it again")
     typer.echo(f"workflow run {run_id}")
 
 
