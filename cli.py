@@ -66,7 +66,6 @@ def oracle(
     gui: Annotated[bool, typer.Option(help="Show the simulator's window (needs a display).")] = False,
 ) -> None:
     """Roll out the scripted oracle and print each episode's final lever-angle error."""
-    import os
 
     from envs import env_class
     from envs.oracle import OracleController, rollout
@@ -75,7 +74,7 @@ def oracle(
 
     if randomize and backend is not Backend.mujoco:
         raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
-    if gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):  # else a silent exit 1
+    if gui and not _has_display():  # else a silent exit 1
         _fail("--gui needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set)")
     config = TaskConfig(randomization=DynamicsRandomization(enabled=randomize))
     env = env_class(backend.value)(config, render_mode="human" if gui else None)
@@ -241,6 +240,13 @@ def _command(*args: str, overrides: list[str] | None, tracking_uri: str | None) 
     """``lever-flow ARGS`` with this command's ``-S`` overrides and tracking URI, quoted for a shell."""
     line = ["lever-flow", *args, *[arg for value in overrides or () for arg in ("-S", value)]]
     return shlex.join(line + (["--tracking-uri", tracking_uri] if tracking_uri else []))
+
+
+def _has_display() -> bool:
+    """Whether a window can open here (X11 or Wayland)."""
+    import os
+
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def _interrupted(error, then: str) -> None:
@@ -531,7 +537,7 @@ def view(
     ]
     for path in paths:
         typer.echo(path)
-    if viewer and (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if viewer and _has_display():
         rerun = os.path.join(os.path.dirname(sys.executable), "rerun")
         os.execv(rerun, [rerun, *paths])
 

@@ -44,8 +44,6 @@ def find_recordings(run_id: str, stage: str | None = None, episode: int = 0) -> 
     """(run id, artefact path) of the recordings to open: episode ``episode``'s, or for an explain stage the
     explained episode's replay and its attributions. ``run_id`` is a stage run or a workflow run; of a
     workflow run, ``stage`` picks the stage (default: the last finished stage with episode recordings)."""
-    if tracking.missing_sqlite_store(mlflow.get_tracking_uri()):
-        raise RecordingNotFound(f"no run {run_id!r}: there is no MLflow store at {mlflow.get_tracking_uri()}")
     try:
         run = mlflow.get_run(run_id)
     except mlflow.exceptions.MlflowException:
