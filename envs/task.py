@@ -44,7 +44,11 @@ STATE_NAMES = (
     "goal_angle",
 )
 ACTION_NAMES = ("delta_joint2", "delta_joint3", "delta_joint4", "gripper")
-START_KINDS = ("home", "grasp")
+# home: the arm at its home pose; grasp: the fingers closed on the handle (half the paper's training
+# episodes); reach: the gripper open just behind the handle, a start between the two (ours, see
+# TaskConfig.reach_start_probability)
+START_KINDS = ("home", "grasp", "reach")
+REACH_STANDOFF = (0.01, 0.08)  # m behind the handle, along the gripper's axis, that a reach start is drawn in
 # The paper's five test episodes (Table "Initial situations"): its |start - goal| gaps exactly, from home,
 # with lever positions near to far across our range (the paper's lever stood further from its arm, so
 # the initial end-effector-to-handle distances are ours: 0.07-0.17 m, largest in episodes 1 and 5 as there).
@@ -73,6 +77,9 @@ class TaskConfig:
     lever_distance: tuple[float, float] = (0.18, 0.26)  # m from the robot base (ours)
     lever_bearing: tuple[float, float] = (-0.5, 0.5)  # rad about the robot base (ours)
     grasp_start_probability: float = 0.0  # episodes without a "start" option that start grasping
+    # ... and that start reaching (ours): the open gripper just behind the handle, so that what lies between
+    # home and a grasp is practised too (the reward sees only the lever, which a home start rarely moves)
+    reach_start_probability: float = 0.0
     randomization: DynamicsRandomization = DynamicsRandomization()  # off unless enabled
 
     def __post_init__(self):
@@ -88,8 +95,14 @@ class TaskConfig:
             low, high = getattr(self, name)
             if not low <= high:
                 raise ValueError(f"{name}={getattr(self, name)} must be (low, high) with low <= high")
-        if not 0 <= self.grasp_start_probability <= 1:
-            raise ValueError(f"grasp_start_probability={self.grasp_start_probability} must be in [0, 1]")
+        for name in ("grasp_start_probability", "reach_start_probability"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be in [0, 1]")
+        if self.grasp_start_probability + self.reach_start_probability > 1:
+            raise ValueError(
+                f"grasp_start_probability={self.grasp_start_probability} and reach_start_probability="
+                f"{self.reach_start_probability} add up to more than 1"
+            )
 
 
 @dataclass(frozen=True)
@@ -99,7 +112,8 @@ class Episode:
     lever_position: np.ndarray  # lever base (x, y, z) in the robot base frame, m
     lever_angle: float  # rad, 0 = upright, positive = tilted away from the robot
     goal: float  # rad
-    start: str  # "home" or "grasp"
+    start: str  # one of START_KINDS
+    standoff: float = 0.0  # m: a reach start's gripper stands this far behind the handle
 
     @property
     def heading(self) -> float:
@@ -162,9 +176,18 @@ def initial_joints(episode: Episode) -> tuple[np.ndarray, float]:
     """Arm joints 1–4 and finger position at the start of ``episode``."""
     if episode.start == "home":
         return np.array([episode.heading, *HOME[1:]]), GRIPPER_OPEN
+    if episode.start == "reach":  # as far back as drawn, or as far as the arm reaches
+        for standoff in np.linspace(episode.standoff, 0.0, 8):
+            reach = grasp_joints(
+                episode.lever_position, episode.heading, episode.lever_angle, standoff=standoff
+            )
+            if reach is not None:
+                return np.array([episode.heading, *reach[0]]), GRIPPER_OPEN
     grasp = grasp_joints(episode.lever_position, episode.heading, episode.lever_angle)
     assert grasp is not None, "validated episodes can always be grasped"
-    return np.array([episode.heading, *grasp[0]]), GRIPPER_ON_HANDLE
+    return np.array(
+        [episode.heading, *grasp[0]]
+    ), GRIPPER_ON_HANDLE if episode.start == "grasp" else GRIPPER_OPEN
 
 
 def validate_lever_position(position) -> np.ndarray:
@@ -199,8 +222,11 @@ def sample_episode(rng: np.random.Generator, config: TaskConfig, options: dict |
         raise ValueError(f"unknown reset option {unknown[0]!r}; expected one of {', '.join(RESET_OPTIONS)}")
     start = options.get("start")
     if start is None:  # training starts half of its episodes grasping the lever (SPEC §1)
-        grasp = config.grasp_start_probability > 0 and rng.random() < config.grasp_start_probability
-        start = "grasp" if grasp else "home"
+        start = "home"
+        grasp, reach = config.grasp_start_probability, config.reach_start_probability
+        if grasp > 0 or reach > 0:  # no draw at all when every episode starts home
+            draw = rng.random()
+            start = "grasp" if draw < grasp else "reach" if draw < grasp + reach else "home"
     if start not in START_KINDS:
         raise ValueError(f"reset option start={start!r} is not one of {', '.join(START_KINDS)}")
 
@@ -228,7 +254,8 @@ def sample_episode(rng: np.random.Generator, config: TaskConfig, options: dict |
                 f"reset options lever_angle={lever_angle} and goal={goal} are not more than "
                 f"{config.min_start_goal_gap} rad apart"
             )
-    return Episode(position, start_angle, goal_angle, start)
+    standoff = rng.uniform(*REACH_STANDOFF) if start == "reach" else 0.0
+    return Episode(position, start_angle, goal_angle, start, standoff)
 
 
 def observation(
