@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envs import task
+from envs.kinematics import forward_kinematics
 from envs.params import ARM, GRIPPER_CLOSED, GRIPPER_OPEN
 
 CONFIG = task.TaskConfig()
@@ -106,3 +107,24 @@ def test_actions_are_scaled_relative_changes_and_the_gripper_follows_the_sign_of
     assert gripper == GRIPPER_CLOSED
     targets, _ = task.joint_targets(np.array([0, 1.45, -1.45, 1.95, 0, 0]), np.array([3.0, -1, 1, 1]), CONFIG)
     np.testing.assert_allclose(targets, [1.5, -1.5, 1.97])  # clipped to a_s and to joint limits
+
+
+def test_a_reach_start_stands_the_open_gripper_behind_the_handle():
+    config = task.TaskConfig(grasp_start_probability=0.5, reach_start_probability=0.25)
+    rng = np.random.default_rng(3)
+    episodes = [task.sample_episode(rng, config) for _ in range(400)]
+    shares = {kind: np.mean([e.start == kind for e in episodes]) for kind in task.START_KINDS}
+    assert abs(shares["grasp"] - 0.5) < 0.07 and abs(shares["reach"] - 0.25) < 0.07
+    for episode in [e for e in episodes if e.start == "reach"][:20]:
+        assert task.REACH_STANDOFF[0] <= episode.standoff <= task.REACH_STANDOFF[1]
+        joints, gripper = task.initial_joints(episode)
+        handle = task.handle_position(episode.lever_position, episode.heading, episode.lever_angle)
+        distance = np.linalg.norm(forward_kinematics(joints) - handle)
+        assert gripper == GRIPPER_OPEN and 0.0 < distance <= episode.standoff + 1e-6
+
+
+def test_start_shares_beyond_one_are_refused():
+    with pytest.raises(ValueError, match="add up to more than 1"):
+        task.TaskConfig(grasp_start_probability=0.8, reach_start_probability=0.3)
+    with pytest.raises(ValueError, match=r"reach_start_probability=-0.1 must be in \[0, 1\]"):
+        task.TaskConfig(reach_start_probability=-0.1)
