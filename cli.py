@@ -442,6 +442,14 @@ def emulate(
         float | None,
         typer.Option(help="Lever calibration: rad per ADC count (default: the hardware config's)."),
     ] = None,
+    late: Annotated[
+        float,
+        typer.Option(
+            help="Answer nothing for SECONDS after opening the ports, then all that queued up (an emulator "
+            "on a busy machine).",
+            metavar="SECONDS",
+        ),
+    ] = 0.0,
 ) -> None:
     """Emulate the arm's servo bus and lever sensor on two pseudo-terminals, MuJoCo behind them.
 
@@ -473,7 +481,10 @@ def emulate(
                 config = dataclasses.replace(config, **{field: value})
             except ValueError as error:
                 _fail(f"{option}: {error}")
-    emulator = Emulator(config, faults, log=say)
+    try:
+        emulator = Emulator(config, faults, log=say, late=late)
+    except ValueError as error:
+        _fail(f"--late: {error}")
     signal.signal(signal.SIGTERM, lambda *_: emulator.stop())
     try:
         emulator.serve(

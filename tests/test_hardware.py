@@ -124,6 +124,19 @@ def test_a_busy_port_is_named_and_a_silent_arduino_too():
         assert torque_states(emulator) == dict.fromkeys(xm430.SERVO_IDS, 0)
 
 
+def test_a_deploy_connects_to_an_emulator_that_answers_late():
+    # as on a machine too busy to schedule the emulator (a sweep's other run training beside it): its
+    # first answers come half a second after the deploy asks
+    with EmulatorProcess(CONFIG, late=0.5) as emulator:
+        env = hardware_env(emulator.config, TaskConfig(horizon=5), emulated=True)
+        try:
+            record = run_episode(env, Still(), options=FACING)
+        finally:
+            env.close()
+        assert len(record.actions) == 5
+        assert torque_went_on_and_off(emulator)
+
+
 def test_a_servo_that_does_not_answer_at_connect_is_named():
     with EmulatorProcess(CONFIG, faults=("servo-silent:13",)) as emulator:
         with pytest.raises(HardwareError, match=r"servo 13 \(joint3\) on /dev/\S+ does not answer ping"):

@@ -21,9 +21,9 @@ class EmulatorProcess:
     then turns the torque off on a bus that is still there; ``stop()`` ends the child.
     """
 
-    def __init__(self, config: HardwareConfig, faults: tuple[str, ...] = ()) -> None:
+    def __init__(self, config: HardwareConfig, faults: tuple[str, ...] = (), late: float = 0.0) -> None:
         command = [sys.executable, "-m", "cli", "emulate", "--adc-zero", str(config.adc_zero)]
-        command += ["--rad-per-count", repr(config.rad_per_count)]
+        command += ["--rad-per-count", repr(config.rad_per_count), "--late", repr(late)]
         for fault in faults:
             command += ["--fault", fault]
         self.process = subprocess.Popen(

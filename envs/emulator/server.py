@@ -76,10 +76,17 @@ class Emulator:
     """Serve until ``stop()``; ``dynamixel_path`` and ``lever_path`` are the ports to open."""
 
     def __init__(
-        self, config: HardwareConfig | None = None, faults: tuple[Fault, ...] = (), log=print
+        self,
+        config: HardwareConfig | None = None,
+        faults: tuple[Fault, ...] = (),
+        log=print,
+        late: float = 0.0,
     ) -> None:
         config = config or HardwareConfig()
         self.config, self.faults, self.log = config, list(faults), log
+        if not 0 <= late < 60:  # also refuses nan
+            raise ValueError(f"late={late} must be at least 0 and under 60 s")
+        self.late = late  # s it answers nothing after opening its ports, as an emulator on a busy machine
         self.sim = MuJoCoSim()
         x, y = config.lever_position
         heading = heading_to((x, y))
@@ -179,6 +186,8 @@ class Emulator:
         """Answer both ports and step the physics in real time until ``stop()``."""
         if on_ready is not None:
             on_ready()
+        if self.late:  # what arrives meanwhile waits in the ports, to be answered late
+            time.sleep(self.late)
         self._apply_faults(None)  # the faults from the start
         dt = self.sim.model.opt.timestep
         start = time.monotonic()

@@ -7,6 +7,7 @@ positions, torque on and off; every failure is a ``HardwareError`` naming the po
 from __future__ import annotations
 
 import fcntl
+import time
 
 import dynamixel_sdk as sdk
 import numpy as np
@@ -15,10 +16,13 @@ import serial
 from envs.hardware import xm430
 from envs.hardware.errors import HardwareError, port_problem
 
-# A lost or late status packet happens on any bus (and on an emulator sharing busy CPUs): a ping or a sync
-# read is tried this many times before a servo counts as silent; at the SDK's 34 ms timeout that is ~0.1 s,
-# two control periods.
+# A lost or late status packet happens on any bus (and on an emulator sharing busy CPUs): a sync read is
+# tried this many times before a servo counts as silent; at the SDK's 34 ms timeout that is ~0.1 s, two
+# control periods.
 STATUS_ATTEMPTS = 3
+# At connect nothing is moving, so a servo gets longer to answer its ping: a bus (or an emulator on a busy
+# machine) that is late by up to this many seconds still connects.
+PING_TIMEOUT = 2.0
 
 
 class DynamixelBus:
@@ -62,22 +66,40 @@ class DynamixelBus:
         status, result, _ = self._packets.read1ByteTxRx(self._port, servo_id, xm430.ADDR_HARDWARE_ERROR)
         return xm430.describe_hardware_error(status) if result == sdk.COMM_SUCCESS else "unreadable"
 
-    def ping_all(self) -> None:
-        """Every servo answers and is an XM430-W350."""
+    def ping_all(self, timeout: float = PING_TIMEOUT) -> None:
+        """Every servo answers (asked again until ``timeout`` s have passed) and is an XM430-W350."""
         for servo_id in self.ids:
-            for _ in range(STATUS_ATTEMPTS):
+            deadline = time.monotonic() + timeout
+            asked = 0
+            while True:
                 model, result, error = self._packets.ping(self._port, servo_id)
-                if result == sdk.COMM_SUCCESS:
+                asked += 1
+                if result == sdk.COMM_SUCCESS or time.monotonic() > deadline:
                     break
                 self._port.clearPort()  # drop a late answer before asking again
+            if asked > 1:  # a late bus answers the pings it missed after the one taken: drop those too
+                self._drain()
             self._check(servo_id, result, error, "ping")
             if model != xm430.MODEL_NUMBER:
                 raise HardwareError(
                     f"{self._servo(servo_id)} is model {model}, not an XM430-W350 ({xm430.MODEL_NUMBER})"
                 )
 
+    def _drain(self, quiet: float = 0.05) -> None:
+        """Drop what arrives until the line has been quiet for ``quiet`` s."""
+        while True:
+            time.sleep(quiet)
+            if not self._port.ser.in_waiting:
+                return
+            self._port.clearPort()
+
     def write1(self, servo_id: int, address: int, value: int, doing: str) -> None:
-        result, error = self._packets.write1ByteTxRx(self._port, servo_id, address, value)
+        """Write one byte; a lost status packet is asked again (the same write twice is the same write)."""
+        for _ in range(STATUS_ATTEMPTS):
+            result, error = self._packets.write1ByteTxRx(self._port, servo_id, address, value)
+            if result == sdk.COMM_SUCCESS:
+                break
+            self._drain()  # the late answer, if it comes, is not the next write's
         self._check(servo_id, result, error, doing)
 
     def set_torque(self, on: bool) -> None:
