@@ -1,21 +1,29 @@
 # Remman & Lekkas, as a workflow: pretrain in PyBullet, fine-tune in MuJoCo (the paper's Gazebo), deploy on
 # the arm (or its emulator), explain with SHAP. Unset parameters take the defaults of AgentConfig and
-# TaskConfig, which are the paper's (SPEC §2).
+# TaskConfig, which are the paper's table (lever_flow/agent/config.py, envs/task.py).
+#
+# The budget, as we read the paper: "50 epochs with 30 training episodes in each" counts cycles of the HER
+# reference code, each of which collects 2 episodes, so an epoch is 60 episodes (3,000 in all) and the
+# fine-tune's 300 episodes are 10 such epochs (600). Read as 1,500 episodes (at the reference code's 40 updates
+# a cycle) no seed reaches 0.95 held-out (0.78-0.87); read as 3,000 at 20 updates a cycle (n_batches, which the
+# paper does not fix, halved: the same 30,000 updates, so about the same wall time) seeds 0-2 reach 0.98, 0.96
+# and 0.98. Measured by benchmarks/learning.py (docs/benchmarks.md).
 name: paper
-description: pretrain (PyBullet, 50 x 30 episodes) -> finetune (MuJoCo, 300 episodes) -> deploy -> explain
+description: pretrain (PyBullet, 50 x 60 episodes) -> finetune (MuJoCo, 600 episodes) -> deploy -> explain
 stages:
   pretrain:
     kind: train
     params:
       backend: pybullet
-      agent: {epochs: 50, episodes_per_epoch: 30, lr_actor: 1.0e-3, lr_critic: 1.0e-3}
+      agent: {epochs: 50, episodes_per_epoch: 60, updates_per_cycle: 20, lr_actor: 1.0e-3, lr_critic: 1.0e-3}
   finetune:
     kind: train
     needs: [pretrain]
     params:
       backend: mujoco
       # half of every batch from the pretraining's replay (ours): the fine-tune then keeps what PyBullet taught
-      agent: {epochs: 10, episodes_per_epoch: 30, lr_actor: 8.0e-4, lr_critic: 8.0e-4, upstream_replay_share: 0.5}
+      agent: {epochs: 10, episodes_per_epoch: 60, updates_per_cycle: 20, lr_actor: 8.0e-4, lr_critic: 8.0e-4,
+              upstream_replay_share: 0.5}
       task: {randomization: {enabled: true}}
   deploy:
     kind: deploy
