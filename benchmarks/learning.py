@@ -39,8 +39,9 @@ from transfer import code_fingerprint, positive
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
-from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.train import train
+from lever_flow.agent.config import AgentConfig, DemonstrationConfig
+from lever_flow.agent.train import demonstration_seeds, train
+from lever_flow.demonstrations import record
 
 THRESHOLDS = (0.9, 0.95)
 
@@ -55,7 +56,15 @@ class Variant:
     task: dict = field(default_factory=dict)
 
     def config(self, seed: int, torch_threads: int = AgentConfig.torch_threads) -> AgentConfig:
-        return AgentConfig(**{**self.agent, "seed": seed, "torch_threads": torch_threads})
+        agent = dict(self.agent)
+        if "demonstrations" in agent:
+            agent["demonstrations"] = DemonstrationConfig(**agent["demonstrations"])
+        return AgentConfig(**{**agent, "seed": seed, "torch_threads": torch_threads})
+
+    @property
+    def demonstrated(self) -> bool:
+        """Whether it learns from the oracle's demonstrations (recorded first, their time counted)."""
+        return "demonstrations" in self.agent
 
 
 VARIANTS = {
@@ -71,6 +80,11 @@ VARIANTS = {
     "cycles30_updates20": Variant(
         "30 cycles of 2 an epoch (3000 episodes) at 20 updates a cycle: the paper's updates, twice the data",
         {"episodes_per_epoch": 60, "updates_per_cycle": 20},
+    ),
+    "demos": Variant(
+        "300 episodes (10 x 30), learning from 100 oracle demonstrations: a quarter of every batch, "
+        "Q-filtered behaviour cloning (weight 1)",
+        {"epochs": 10, "demonstrations": {"episodes": 100}},
     ),
     "reach": Variant(
         "a quarter of the training episodes start reaching (open gripper 1-8 cm behind the handle), a "
@@ -93,7 +107,7 @@ class Curve:
     """An ``on_epoch`` callback: the held-out summary every ``every`` epochs, with the training episodes and
     the wall time (less this callback's and ``floor``'s own time) it took to get there."""
 
-    def __init__(self, make_env, seed: int, episodes: int, every: int, floor: Floor):
+    def __init__(self, make_env, seed: int, episodes: int, every: int, floor: Floor, spent: float = 0.0):
         self.make_env, self.seed, self.episodes, self.every, self.floor = (
             make_env,
             seed,
@@ -103,7 +117,7 @@ class Curve:
         )
         self.points: list[dict] = []
         self.seconds = 0.0
-        self.start = time.perf_counter()
+        self.start = time.perf_counter() - spent  # e.g. recording the demonstrations
 
     def wall(self) -> float:
         return time.perf_counter() - self.start - self.seconds - self.floor.seconds
@@ -132,9 +146,22 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
     task = dataclasses.replace(paper_task, **variant.task)
     clock = PhysicsClock(functools.partial(LeverPyBulletEnv, task))  # training's envs: their physics timed
     evaluation_env = functools.partial(LeverPyBulletEnv, paper_task)
+    demonstrations = None
+    if variant.demonstrated:  # as a demonstrate stage records them; their time is the run's
+        demonstrations = record(
+            functools.partial(LeverPyBulletEnv, task),
+            demonstration_seeds(seed, config.demonstrations.episodes),
+        )
     floor = Floor(config)
-    curve = Curve(evaluation_env, seed, args.eval_episodes, args.held_out_every, floor)
-    result = train(clock, config, on_epoch=chained(curve, floor), progress=True)
+    spent = demonstrations.seconds if demonstrations is not None else 0.0
+    curve = Curve(evaluation_env, seed, args.eval_episodes, args.held_out_every, floor, spent)
+    result = train(
+        clock,
+        config,
+        on_epoch=chained(curve, floor),
+        progress=True,
+        demonstrations=demonstrations.episodes if demonstrations is not None else None,
+    )
     final = curve.add(result.agent)
     wall = curve.points[-1]["wall_s"]
     floor.close()
@@ -142,7 +169,7 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
     steps = agent.env_steps + config.epochs * config.test_episodes * agent.horizon
     floor_s = floor.total(agent.updates, steps, clock)
     save.parent.mkdir(parents=True, exist_ok=True)
-    agent.save(save)  # without its replay: for a look at the policy (deploy, transfer), not to train on
+    agent.save(save, include_replay=True)  # with its replay: a fine-tune can draw on it (transfer.py)
     return {
         "variant": name,
         "seed": seed,
@@ -159,6 +186,8 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
         "physics_ms_per_step": round(floor.physics_total(steps, clock) / steps * 1000, 3),
         "steps_with_tests": steps,
         "torch_threads": config.torch_threads,
+        "demonstration_s": round(spent, 1),
+        "demonstration_success": demonstrations.success_rate if demonstrations is not None else None,
         "code": code_fingerprint(),
     }
 
@@ -255,10 +284,22 @@ def main() -> None:
     report(runs, args)
 
 
+def at_wall(curve: list[dict], seconds: float) -> float | None:
+    """Held-out success at the last curve point reached within ``seconds`` of wall time."""
+    reached = [p["success_rate"] for p in curve if p["wall_s"] <= seconds * 1.02]  # 2 %: timing noise
+    return reached[-1] if reached else None
+
+
 def report(runs: list[dict], args) -> None:
+    # equal wall time: every run scored at the median wall time of the quickest variant in the table
+    walls = {r["variant"]: [] for r in runs}
+    for r in runs:
+        walls[r["variant"]].append(r["wall_s"])
+    equal_wall = min(float(np.median(w)) for w in walls.values())
     header = (
         f"{'variant':<20} {'seed':>4} {'episodes':>8} {'held-out':>9} {'95 % interval':>13} {'home':>5} "
-        f"{'grasp':>5} {'ep->0.9':>7} {'ep->0.95':>8} {'wall s':>7} {'floor s':>7} {'x floor':>7}"
+        f"{'grasp':>5} {'ep->0.9':>7} {'ep->0.95':>8} {f'@{equal_wall:.0f} s':>7} {'wall s':>7} "
+        f"{'floor s':>7} {'x floor':>7}"
     )
     print("\n" + header)
 
@@ -274,6 +315,7 @@ def report(runs: list[dict], args) -> None:
             f"{r['variant']:<20} {r['seed']:>4} {r['episodes']:>8} {h['success_rate']:>9.2f} {interval:>13} "
             f"{h.get('success_rate_home', nan):>5.2f} {h.get('success_rate_grasp', nan):>5.2f} "
             f"{cell(episodes_to(r['curve'], 0.9)):>7} {cell(episodes_to(r['curve'], 0.95)):>8} "
+            f"{cell(at_wall(r['curve'], equal_wall)):>7} "
             f"{r['wall_s']:>7.0f} {r['floor_s']:>7.0f} {r['wall_over_floor']:>7.2f}"
         )
     summaries = {}
@@ -302,7 +344,11 @@ def report(runs: list[dict], args) -> None:
     print(f"code: {', '.join(codes)}" + (" (runs made by different code)" if len(codes) > 1 else ""))
     plot(runs, args.plot)
     print(f"learning curves: {args.plot}")
-    print(json.dumps({"benchmark": "learning", "target_success": 0.95, "variants": summaries, "runs": runs}))
+    print(
+        f"@{equal_wall:.0f} s: held-out success at the quickest variant's median wall time (equal wall time)"
+    )
+    report = {"benchmark": "learning", "target_success": 0.95, "equal_wall_s": equal_wall}
+    print(json.dumps({**report, "variants": summaries, "runs": runs}))
 
 
 if __name__ == "__main__":

@@ -139,14 +139,17 @@ def expand(grid: list[tuple[str, list[str]]], seeds: int) -> list[Variant]:
 
 
 def sweep_overrides(base: LoadedWorkflow, seed: int, threads: int | None) -> dict[str, str]:
-    """What the sweep itself sets in each run: the seed of every train stage's agent and of every explain
-    stage's second estimator, and with ``threads`` the torch threads of every train stage."""
+    """What the sweep itself sets in each run: the seed of every train stage's agent, of every demonstrate
+    stage's episodes and of every explain stage's second estimator, and with ``threads`` the torch threads
+    of every train stage."""
     out = {}
     for name, stage in base.workflow.stages.items():
         if stage.kind == "train":
             out[f"{name}.agent.seed"] = str(seed)
             if threads is not None:
                 out[f"{name}.agent.torch_threads"] = str(threads)
+        elif stage.kind == "demonstrate":  # each seed learns from demonstrations of its own
+            out[f"{name}.seed"] = str(seed)
         elif stage.kind == "explain":
             out[f"{name}.second_estimator.seed"] = str(seed)
     return out

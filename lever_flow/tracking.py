@@ -19,7 +19,13 @@ DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; arte
 SERVER_TIMEOUT_S = 5.0  # a tracking server that has not answered by then is not there
 TAG_PREFIX = "lever_flow."
 # metric names, one place (the workflow logs them, `lever-flow runs` reads them)
+METRIC_DEMONSTRATE_SUCCESS = "demonstrate/success_rate"  # of the oracle's recorded episodes
+METRIC_DEMONSTRATE_FINAL_ERROR = "demonstrate/final_error_mean"
+METRIC_DEMONSTRATE_SECONDS = "demonstrate/seconds"  # wall time of recording them
 METRIC_TRAIN_SUCCESS = "train/success_rate"
+# with demonstrations, per epoch: the Q-filtered cloning loss, the share of demonstration rows cloned
+METRIC_TRAIN_BC_LOSS = "train/bc_loss"
+METRIC_TRAIN_BC_FILTER_RATE = "train/bc_filter_rate"
 EVAL_PREFIX = "eval/"  # + a key of ``episodes.summary``: the held-out episodes after training
 METRIC_EVAL_SUCCESS = EVAL_PREFIX + "success_rate"
 METRIC_ZERO_SHOT_SUCCESS = EVAL_PREFIX + "zero_shot_success_rate"  # the same episodes before fine-tuning
@@ -35,6 +41,7 @@ HEADLINE_METRICS = (
     METRIC_EVAL_SUCCESS,
     METRIC_ZERO_SHOT_SUCCESS,
     METRIC_TRAIN_SUCCESS,
+    METRIC_DEMONSTRATE_SUCCESS,
     METRIC_DEPLOY_SUCCESS,
     METRIC_DEPLOY_CONTROL_HZ,
     METRIC_EXPLAIN_ADDITIVITY,

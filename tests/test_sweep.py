@@ -12,8 +12,8 @@ import time
 import pytest
 from test_workflow import client, lever_flow, runs_of
 
-from lever_flow.sweep import NO_GRID, Variant, expand, parse_grid, split_values
-from lever_flow.workflow.loader import WorkflowError
+from lever_flow.sweep import NO_GRID, Variant, expand, parse_grid, split_values, sweep_overrides
+from lever_flow.workflow.loader import WorkflowError, load_workflow
 
 # pretrain in a few seconds
 PRETRAIN = """\
@@ -66,6 +66,16 @@ def test_values_split_at_top_level_commas_only():
     assert split_values("[0.2, 0.05],[0.22,0]") == ["[0.2, 0.05]", "[0.22,0]"]
     assert split_values("{a: 1, b: 2}, 'x,y'") == ["{a: 1, b: 2}", "'x,y'"]
     assert split_values("3") == ["3"]
+
+
+def test_each_seed_of_a_sweep_seeds_the_demonstrations_the_training_and_the_second_estimator():
+    overrides = sweep_overrides(load_workflow("workflows/demos.yaml"), 3, None)
+    assert overrides == {
+        "demonstrate.seed": "3",
+        "pretrain.agent.seed": "3",
+        "finetune.agent.seed": "3",
+        "explain.second_estimator.seed": "3",
+    }
 
 
 def test_the_grid_is_every_combination_times_the_seeds():

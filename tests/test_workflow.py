@@ -552,9 +552,10 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, workflow):
     assert not (tmp_path / "mlflow.db").exists()
 
 
-def test_the_paper_workflow_trains_with_the_papers_defaults():
-    # what benchmarks/train_pybullet.py measures (AgentConfig() in PyBullet) is the paper's pretrain stage,
-    # and its fine-tune changes only what the paper (and our replay share) says
+def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_cycles():
+    # the paper's table everywhere (AgentConfig's defaults); the budget read as the HER reference code's
+    # cycles of 2 episodes (30 an epoch) at 20 updates a cycle, as benchmarks/learning.py's
+    # cycles30_updates20 measures it; its fine-tune changes only what the paper (and our replay share) says
     import dataclasses
 
     from envs.task import TaskConfig
@@ -563,15 +564,23 @@ def test_the_paper_workflow_trains_with_the_papers_defaults():
 
     paper = load_workflow(ROOT / "workflows" / "paper.yaml")
     pretrain, finetune = paper.stage_params("pretrain"), paper.stage_params("finetune")
-    assert (pretrain.backend, pretrain.agent, pretrain.task) == ("pybullet", AgentConfig(), TaskConfig())
+    budget = {"episodes_per_epoch": 60, "updates_per_cycle": 20}
+    assert (pretrain.backend, pretrain.task) == ("pybullet", TaskConfig())
+    assert pretrain.agent == AgentConfig(**budget)
     assert pretrain.collector == CollectorConfig()
-    assert (pretrain.agent.epochs, pretrain.agent.episodes_per_epoch) == (50, 30)  # 1500 episodes
+    assert pretrain.agent.epochs * pretrain.agent.cycles_per_epoch == 50 * 30  # 3000 episodes
     changed = {
         f.name: getattr(finetune.agent, f.name)
         for f in dataclasses.fields(AgentConfig)
         if getattr(finetune.agent, f.name) != getattr(AgentConfig(), f.name)
     }
-    assert changed == {"epochs": 10, "lr_actor": 8e-4, "lr_critic": 8e-4, "upstream_replay_share": 0.5}
+    assert changed == {
+        "epochs": 10,
+        **budget,
+        "lr_actor": 8e-4,
+        "lr_critic": 8e-4,
+        "upstream_replay_share": 0.5,
+    }
     assert finetune.backend == "mujoco" and finetune.task.randomization.enabled
 
 

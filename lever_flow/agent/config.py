@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -9,6 +10,27 @@ from pydantic import StrictInt  # workflow files: YAML's true/false are not the 
 
 CollectorBackend = Literal["local", "multiprocess", "ray", "background"]
 COLLECTOR_BACKENDS: tuple[str, ...] = CollectorBackend.__args__
+
+
+@dataclass(frozen=True)
+class DemonstrationConfig:
+    """Learning from the scripted oracle's demonstrations (Nair et al. 2018): a ``demonstrate`` stage records
+    ``episodes``; a train stage that needs it draws ``batch_share`` of every batch from them and adds the
+    Q-filtered behaviour-cloning loss, weighted ``bc_weight``, to the actor's."""
+
+    __pydantic_config__ = {"extra": "forbid"}
+
+    episodes: StrictInt = 100  # oracle episodes the demonstrate stage records
+    batch_share: float = 0.25  # share of every batch drawn from the demonstrations, HER-relabelled too
+    bc_weight: float = 1.0  # weight of the Q-filtered behaviour cloning in the actor's loss
+
+    def __post_init__(self):
+        if self.episodes < 1:
+            raise ValueError(f"episodes={self.episodes} must be at least 1")
+        if not 0.0 < self.batch_share < 1.0:  # NaN too
+            raise ValueError(f"batch_share={self.batch_share} must be in (0, 1)")
+        if not (self.bc_weight >= 0.0 and math.isfinite(self.bc_weight)):
+            raise ValueError(f"bc_weight={self.bc_weight} must be finite and not negative")
 
 
 @dataclass(frozen=True)
@@ -39,6 +61,8 @@ class AgentConfig:
     # the simulator it was trained in (RLPD's symmetric sampling), so the critic is not refit to the
     # first few episodes of the new simulator alone; needs a checkpoint saved with its replay
     upstream_replay_share: float = 0.0
+    # learning from demonstrations (ours, after Nair et al. 2018): used when a demonstrate stage is needed
+    demonstrations: DemonstrationConfig = DemonstrationConfig()
     norm_clip: float = 5.0  # normalised inputs are clipped to +-norm_clip
     norm_eps: float = 0.01  # floor on the normaliser's std
     td3_policy_noise: float = 0.2  # td3: std of the noise on the target action...
@@ -48,6 +72,8 @@ class AgentConfig:
     torch_threads: StrictInt = 2
 
     def __post_init__(self):
+        if isinstance(self.demonstrations, dict):  # as ``asdict`` writes it (checkpoints) or a script's YAML
+            object.__setattr__(self, "demonstrations", DemonstrationConfig(**self.demonstrations))
         if self.algorithm not in ("ddpg", "td3"):
             raise ValueError(f"algorithm={self.algorithm!r} is not one of ddpg, td3")
         positive = (
@@ -65,6 +91,30 @@ class AgentConfig:
             raise ValueError(
                 f"episodes_per_epoch={self.episodes_per_epoch} is not a multiple of "
                 f"episodes_per_cycle={self.episodes_per_cycle}"
+            )
+
+    def batch_rows(
+        self, batch_size: int, *, upstream: bool = False, demonstrations: bool = False
+    ) -> tuple[int, int, int]:
+        """Rows of a batch of ``batch_size`` from the agent's own replay, from the upstream stage's (when it
+        draws on one) and from the demonstrations (when it has them): the shares, rounded, computed here."""
+        prior = round(self.upstream_replay_share * batch_size) if upstream else 0
+        shown = round(self.demonstrations.batch_share * batch_size) if demonstrations else 0
+        return batch_size - prior - shown, prior, shown
+
+    def check_demonstration_share(self, *, upstream: bool) -> None:
+        """ValueError unless batches with demonstrations (and the upstream replay) keep rows of each."""
+        share = self.demonstrations.batch_share
+        if upstream and self.upstream_replay_share + share >= 1.0:
+            raise ValueError(
+                f"demonstrations.batch_share={share} and upstream_replay_share={self.upstream_replay_share} "
+                "leave no share of the batch to the stage's own episodes (their sum must be less than 1)"
+            )
+        own, _, shown = self.batch_rows(self.batch_size, upstream=upstream, demonstrations=True)
+        if own < 1 or shown < 1:
+            raise ValueError(
+                f"demonstrations.batch_share={share} of batch_size={self.batch_size} rounds to {shown} "
+                f"demonstration rows and {own} of the stage's own (each needs at least 1)"
             )
 
     @property

@@ -1,5 +1,6 @@
 """TorchRL's ``DDPGLoss`` and ``TD3Loss`` with the two terms of the HER reference code they lack: targets
-clipped to the range of returns, and an L2 penalty on the actor's actions."""
+clipped to the range of returns, and an L2 penalty on the actor's actions; and, on batches with rows from
+demonstrations, the Q-filtered behaviour cloning of Nair et al. 2018."""
 
 from __future__ import annotations
 
@@ -13,6 +14,26 @@ from torchrl.objectives import DDPGLoss, TD3Loss
 from torchrl.objectives.value import TD0Estimator
 
 from lever_flow.agent.config import AgentConfig
+
+DEMONSTRATION = "demonstration"  # batch key, [batch] bool: the row was drawn from the demonstrations
+
+
+def q_filtered_cloning(
+    action: torch.Tensor,
+    tensordict: TensorDictBase,
+    demonstration_value: torch.Tensor,
+    policy_value: torch.Tensor,
+) -> tuple[torch.Tensor, dict]:
+    """Behaviour cloning with the Q-filter (Nair et al. 2018): the mean over the batch's demonstration rows
+    of 1[Q(s, a_demo) > Q(s, pi(s))] ||pi(s) - a_demo||^2, with ``action`` = pi(s) and both values from the
+    current critic; the filter passes no gradient. Also the share of demonstration rows it let through."""
+    shown = tensordict.get(DEMONSTRATION)
+    with torch.no_grad():
+        passed = shown & (demonstration_value > policy_value)
+    squared = (action - tensordict.get("action")).square().sum(-1)
+    rows = shown.sum().clamp(min=1)
+    loss = (squared * passed).sum() / rows
+    return loss, {"bc_loss": loss.detach(), "bc_filter_rate": passed.sum() / rows}
 
 
 class ClippedTD0Estimator(TD0Estimator):
@@ -47,8 +68,9 @@ def _holding(network: TensorDictModule, params: TensorDictBase) -> TensorDictMod
 
 
 class HERDDPGLoss(DDPGLoss):
-    """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s'))))^2; actor: -Q(s, pi(s)) + action_l2 mean(pi(s)^2).
-    Target actor and critic are both delayed (Polyak-averaged by ``SoftUpdate``).
+    """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s'))))^2; actor: -Q(s, pi(s)) + action_l2 mean(pi(s)^2),
+    plus ``bc_weight`` times the Q-filtered cloning (``q_filtered_cloning``) on a batch with demonstration
+    rows. Target actor and critic are both delayed (Polyak-averaged by ``SoftUpdate``).
 
     ``DDPGLoss`` keeps the parameters, their targets and the value estimator. The two losses call the
     wrapped networks on tensors rather than through their ``TensorDictModule`` wrappers; the targets are
@@ -63,6 +85,7 @@ class HERDDPGLoss(DDPGLoss):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
         _clipped_estimator(self, self.actor_critic, config)
         self.action_l2 = config.action_l2
+        self.bc_weight = config.demonstrations.bc_weight
         # held in a tuple so that they are not registered: their parameters are the loss's target buffers.
         # TorchRL warns when target parameters are read before a ``SoftUpdate`` is made for this loss; the
         # agent makes it right after
@@ -96,7 +119,11 @@ class HERDDPGLoss(DDPGLoss):
             "target_value": target,
         }
 
-    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+    def loss_actor(
+        self, tensordict: TensorDictBase, demonstration_value: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict]:
+        """With ``demonstration_value``, Q(s, a) of the batch as the critic's loss computed it, the batch's
+        demonstration rows also clone their actions where the critic prefers them."""
         observation, goal = self._inputs(tensordict)
         action = self.actor_network.module(observation, goal)
         critic = self.value_network.module
@@ -105,20 +132,31 @@ class HERDDPGLoss(DDPGLoss):
             q = critic(observation, goal, action).squeeze(-1)
         finally:
             critic.requires_grad_(True)
-        return -q.mean() + self.action_l2 * action.square().mean(), {}
+        loss = -q.mean() + self.action_l2 * action.square().mean()
+        if demonstration_value is None:
+            return loss, {}
+        cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q.detach())
+        return loss + self.bc_weight * cloning, info
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         loss_value, info = self.loss_value(tensordict)
-        loss_actor, _ = self.loss_actor(tensordict)
+        demonstrated = info["pred_value"] if DEMONSTRATION in tensordict.keys() else None
+        loss_actor, cloning = self.loss_actor(tensordict, demonstrated)
         return TensorDict(
-            {"loss_actor": loss_actor, "loss_value": loss_value, "q_mean": info["pred_value"].mean()},
+            {
+                "loss_actor": loss_actor,
+                "loss_value": loss_value,
+                "q_mean": info["pred_value"].mean(),
+                **cloning,
+            },
             batch_size=[],
         )
 
 
 class HERTD3Loss(TD3Loss):
-    """TD3 (twin critics, target policy smoothing) with the same clipped targets and action penalty; the
-    training loop delays the actor's updates."""
+    """TD3 (twin critics, target policy smoothing) with the same clipped targets, action penalty and
+    Q-filtered cloning (judged by the first critic, as the actor is); the training loop delays the actor's
+    updates."""
 
     value_loss_key = "loss_qvalue"
 
@@ -133,8 +171,12 @@ class HERTD3Loss(TD3Loss):
         )
         _clipped_estimator(self, None, config)
         self.action_l2 = config.action_l2
+        self.bc_weight = config.demonstrations.bc_weight
 
-    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+    def actor_loss(
+        self, tensordict: TensorDictBase, demonstration_value: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict]:
+        """``demonstration_value``: the first critic's Q(s, a) of the batch, as in ``HERDDPGLoss``."""
         acting = tensordict.select(*self.actor_network.in_keys, strict=False)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             acting = self.actor_network(acting)
@@ -144,12 +186,25 @@ class HERTD3Loss(TD3Loss):
         )
         q = self._vmap_qvalue_network00(critic_input, self._cached_detach_qvalue_network_params)
         q_first = q.get(self.tensor_keys.state_action_value)[0].squeeze(-1)  # TD3: the first critic
-        return -q_first.mean() + self.action_l2 * action.square().mean(), {}
+        loss = -q_first.mean() + self.action_l2 * action.square().mean()
+        if demonstration_value is None:
+            return loss, {}
+        cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q_first.detach())
+        return loss + self.bc_weight * cloning, info
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        loss_actor, _ = self.actor_loss(tensordict)
-        loss_value, info = self.value_loss(tensordict)
+        if DEMONSTRATION in tensordict.keys():  # the cloning's filter needs the critic's Q(s, a) first
+            loss_value, info = self.value_loss(tensordict)
+            loss_actor, cloning = self.actor_loss(tensordict, info["pred_value"][0])
+        else:
+            loss_actor, cloning = self.actor_loss(tensordict)
+            loss_value, info = self.value_loss(tensordict)
         return TensorDict(
-            {"loss_actor": loss_actor, "loss_qvalue": loss_value, "q_mean": info["pred_value"][0].mean()},
+            {
+                "loss_actor": loss_actor,
+                "loss_qvalue": loss_value,
+                "q_mean": info["pred_value"][0].mean(),
+                **cloning,
+            },
             batch_size=[],
         )

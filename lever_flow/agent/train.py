@@ -10,7 +10,7 @@ import os
 import random
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import gymnasium as gym
@@ -26,7 +26,7 @@ from lever_flow.agent.collectors import build_collector
 from lever_flow.agent.config import AgentConfig, CollectorConfig
 from lever_flow.agent.exploration import ExploringPolicy
 from lever_flow.agent.her import HindsightReplayBuffer, relabel
-from lever_flow.agent.loss import HERDDPGLoss, HERTD3Loss
+from lever_flow.agent.loss import DEMONSTRATION, HERDDPGLoss, HERTD3Loss
 from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
 from lever_flow.agent.normalizer import Normalizer
 
@@ -35,11 +35,17 @@ logging.getLogger("torchrl").setLevel(logging.WARNING)
 EnvFactory = Callable[[], gym.Env]
 TEST_SEED_OFFSET = 1_000_000  # test episodes use seeds no training episode uses
 HELD_OUT_SEED = 5_000_000  # final held-out evaluations: seeds no training or test episode uses
+DEMONSTRATION_SEED = 3_000_000  # the oracle's demonstrations: seeds no training, test or held-out one uses
 
 
 def held_out_seeds(agent_seed: int, episodes: int) -> list[int]:
     """Seeds of the held-out evaluation episodes of an agent trained with ``agent_seed``."""
     return [HELD_OUT_SEED + agent_seed * 10_000 + i for i in range(episodes)]
+
+
+def demonstration_seeds(seed: int, episodes: int) -> list[int]:
+    """Seeds of the demonstration episodes a demonstrate stage with ``seed`` records."""
+    return [DEMONSTRATION_SEED + seed * 10_000 + i for i in range(episodes)]
 
 
 @dataclass
@@ -56,6 +62,9 @@ class EpochMetrics:
     env_steps_per_s: float  # during this epoch's collection
     updates_per_s: float  # during this epoch's updates
     seconds: float  # wall time of the epoch
+    # with demonstrations: the Q-filtered cloning loss, and the share of demonstration rows the filter passed
+    bc_loss: float | None = None
+    bc_filter_rate: float | None = None
 
 
 @dataclass
@@ -118,6 +127,10 @@ class Agent:
         # loaded until train() puts them in their own replay
         self.upstream_replay: HindsightReplayBuffer | None = None
         self.upstream_episodes: TensorDictBase | None = None
+        # learning from demonstrations: the demonstrate stage's episodes, drawn from at
+        # config.demonstrations.batch_share; train() puts them in a replay of their own size that nothing
+        # else writes to (not in checkpoints: the stage hands them to train() again on a resume)
+        self.demonstration_replay: HindsightReplayBuffer | None = None
         self.epoch = self.env_steps = self.updates = self.episodes = 0
 
     @property
@@ -137,17 +150,29 @@ class Agent:
             batch.set((*prefix, "desired_goal"), self.goal_normalizer(batch.get((*prefix, "desired_goal"))))
         return batch
 
+    def batch_rows(self, batch_size: int) -> tuple[int, int, int]:
+        """Rows of every batch from the agent's own replay, the upstream stage's and the demonstrations."""
+        return self.config.batch_rows(
+            batch_size,
+            upstream=self.upstream_replay is not None,
+            demonstrations=self.demonstration_replay is not None,
+        )
+
     def sample(self, batches: int, batch_size: int) -> TensorDictBase:
         """``batches`` normalised batches of relabelled transitions, [batches, batch_size]: each with its
-        ``upstream_replay_share`` from the upstream stage's replay when fine-tuning."""
-        upstream = (
-            round(self.config.upstream_replay_share * batch_size) if self.upstream_replay is not None else 0
-        )
-        own = batch_size - upstream
-        drawn = self.replay.sample(batches * own).reshape(batches, own)
+        ``upstream_replay_share`` from the upstream stage's replay when fine-tuning, and its
+        ``demonstrations.batch_share`` from the demonstrations (marked ``DEMONSTRATION``) when it has them;
+        own rows first, then the upstream's, then the demonstrations'."""
+        own, upstream, demonstrated = self.batch_rows(batch_size)
+        parts = [self.replay.sample(batches * own).reshape(batches, own)]
         if upstream:
-            prior = self.upstream_replay.sample(batches * upstream).reshape(batches, upstream)
-            drawn = torch.cat([drawn, prior], dim=1)
+            parts.append(self.upstream_replay.sample(batches * upstream).reshape(batches, upstream))
+        if demonstrated:
+            shown = self.demonstration_replay.sample(batches * demonstrated).reshape(batches, demonstrated)
+            for part in parts:
+                part.set(DEMONSTRATION, torch.zeros(part.shape, dtype=torch.bool))
+            parts.append(shown.set(DEMONSTRATION, torch.ones(shown.shape, dtype=torch.bool)))
+        drawn = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
         return self.normalize(drawn)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
@@ -169,6 +194,9 @@ class Agent:
         out = {"critic_loss": float(critic_loss.detach()), "q_mean": float(losses["q_mean"])}
         if update_actor:
             out["actor_loss"] = float(actor_loss.detach())
+            if "bc_loss" in losses.keys():  # the batch had demonstration rows
+                out["bc_loss"] = float(losses["bc_loss"])
+                out["bc_filter_rate"] = float(losses["bc_filter_rate"])
         return out
 
     @classmethod
@@ -359,16 +387,39 @@ def evaluate(policy: GoalPolicy, envs: Sequence[gym.Env], seeds: list[int]) -> f
     return successes / len(seeds)
 
 
+def mean_of(losses: list[dict[str, float]], name: str) -> float | None:
+    """The mean of ``name`` over the updates that measured it (None if none did)."""
+    values = [x[name] for x in losses if name in x]
+    return float(np.mean(values)) if values else None
+
+
+def update_normalizers(agent: Agent, episodes: TensorDictBase, reward_fn) -> None:
+    """Normaliser statistics from whole episodes [n, horizon], every transition relabelled as training will
+    see it (drawing on the agent's replay generator)."""
+    n, horizon = episodes.shape
+    relabelled = relabel(
+        episodes,
+        torch.arange(n).repeat_interleave(horizon),
+        torch.arange(horizon).repeat(n),
+        reward_fn,
+        agent.config.relabel_ratio,
+        agent.replay_generator,
+    )
+    agent.observation_normalizer.update(relabelled.get("observation"))
+    agent.goal_normalizer.update(relabelled.get("desired_goal"))
+
+
 # Settings a run may change between its checkpoints: how long it trains and on how many threads.
 RESUMABLE_CHANGES = ("epochs", "torch_threads")
 
 
 def check_resumable(trained: AgentConfig, config: AgentConfig) -> None:
     """ValueError unless ``config`` trains on what ``trained`` made, changing only ``RESUMABLE_CHANGES``."""
-    for name, value in asdict(trained).items():
-        if name not in RESUMABLE_CHANGES and getattr(config, name) != value:
+    for name in (f.name for f in fields(trained)):
+        now, then = getattr(config, name), getattr(trained, name)
+        if name not in RESUMABLE_CHANGES and now != then:
             raise ValueError(
-                f"{name}={getattr(config, name)!r}: the agent was trained with {name}={value!r}; training "
+                f"{name}={now!r}: the agent was trained with {name}={then!r}; training "
                 f"on may change only {' and '.join(RESUMABLE_CHANGES)} (fine-tuning starts afresh from it)"
             )
 
@@ -384,12 +435,15 @@ def train(
     collection: CollectorConfig | None = None,
     on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
     progress: bool = True,
+    demonstrations: TensorDictBase | None = None,
 ) -> TrainResult:
     """Train until the agent has ``config.epochs`` epochs: from scratch, from a fresh ``agent`` (fine-tuning,
     see ``Agent.fine_tune_from``), or on from a loaded checkpoint (which resumes exactly: its counters seed
     the episodes and its RNG states continue, so the same ``config`` gives the run an interruption broke
     off; a larger ``epochs`` trains it on). ``collection`` says where episodes are collected (default: in
-    this process)."""
+    this process). ``demonstrations``, whole episodes [n, horizon] as the collector's (pass the same ones
+    again to resume), go to a replay of their own from which every batch draws
+    ``config.demonstrations.batch_share``, and the actor clones them where the critic prefers them."""
     config = config or (agent.config if agent is not None else AgentConfig())
     if agent is not None:
         check_resumable(agent.config, config)
@@ -399,7 +453,8 @@ def train(
     torch.set_num_threads(config.torch_threads)
     test_envs = [make_env() for _ in range(config.test_episodes)]
     test_env = test_envs[0]  # also tells the agent the env's sizes and reward
-    if agent is None or agent.updates == 0:  # a fresh start (or fine-tune) seeds every random stream
+    fresh = agent is None or agent.updates == 0
+    if fresh:  # a fresh start (or fine-tune) seeds every random stream
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
         random.seed(config.seed)
@@ -414,6 +469,13 @@ def train(
         agent.upstream_replay = make_replay(agent, test_env, agent.upstream_episodes.numel())
         agent.upstream_replay.extend(agent.upstream_episodes)
         agent.upstream_episodes = None  # the replay holds them now
+    if demonstrations is not None and agent.demonstration_replay is None:
+        config.check_demonstration_share(upstream=agent.upstream_replay is not None)
+        # sized to them exactly and never extended: collected episodes go to agent.replay only
+        agent.demonstration_replay = make_replay(agent, test_env, demonstrations.numel())
+        agent.demonstration_replay.extend(demonstrations)
+        if fresh:  # the normalisers see the demonstrations as the batches will (a checkpoint has them)
+            update_normalizers(agent, demonstrations, reward_fn_of(test_env))
     collection = collection or CollectorConfig()
     rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
     collector = make_collector(make_env, agent, collection)
@@ -441,17 +503,7 @@ def train(
             agent.episodes += episodes.shape[0]
             agent.env_steps += episodes.numel()
             # 2. normaliser statistics from the new episodes, relabelled as training will see them
-            n, horizon = episodes.shape
-            fresh = relabel(
-                episodes,
-                torch.arange(n).repeat_interleave(horizon),
-                torch.arange(horizon).repeat(n),
-                reward_fn,
-                config.relabel_ratio,
-                agent.replay_generator,
-            )
-            agent.observation_normalizer.update(fresh.get("observation"))
-            agent.goal_normalizer.update(fresh.get("desired_goal"))
+            update_normalizers(agent, episodes, reward_fn)
             collect_time += time.perf_counter() - t
             # 3. gradient updates on relabelled batches, then the targets follow; neither replay nor
             # normaliser changes during the updates, so the cycle's batches are drawn and normalised at once
@@ -491,6 +543,8 @@ def train(
             / max(collect_time, 1e-9),
             updates_per_s=config.cycles_per_epoch * config.updates_per_cycle / max(update_time, 1e-9),
             seconds=time.perf_counter() - epoch_start,
+            bc_loss=mean_of(losses, "bc_loss"),
+            bc_filter_rate=mean_of(losses, "bc_filter_rate"),
         )
         result.history.append(metrics)
         last_success, collect_total = success, collect_total + collect_time

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel
 
-from lever_flow.workflow.schema import DeployParams, ExplainParams, TrainParams
+from lever_flow.workflow.schema import DemonstrateParams, DeployParams, ExplainParams, TrainParams
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,8 @@ class StageKind:
     output: str | None = None  # artefact every finished run of this kind holds for downstream stages
     hardware: bool = False  # always runs, never cached: the world is not a cache
     needs: str | None = None  # the kind of upstream stage it runs on: a stage of this kind must need one
+    # the kinds of upstream stage it can use, at most one stage of each (None: it may need any stages)
+    uses: tuple[str, ...] | None = None
 
     def load_runner(self) -> StageRunner:
         module, function = self.runner.split(":")
@@ -41,7 +43,18 @@ class StageKind:
 
 
 KINDS: dict[str, StageKind] = {
-    "train": StageKind(TrainParams, "lever_flow.workflow.train_stage:run_train_stage", "checkpoint/agent.pt"),
+    "demonstrate": StageKind(
+        DemonstrateParams,
+        "lever_flow.workflow.demonstrate_stage:run_demonstrate_stage",
+        "demonstrations/episodes.npz",  # lever_flow.demonstrations.Demonstrations
+        uses=(),  # the oracle needs nothing
+    ),
+    "train": StageKind(
+        TrainParams,
+        "lever_flow.workflow.train_stage:run_train_stage",
+        "checkpoint/agent.pt",
+        uses=("train", "demonstrate"),  # the policy it fine-tunes, the demonstrations it learns from
+    ),
     "deploy": StageKind(
         DeployParams,
         "lever_flow.workflow.deploy_stage:run_deploy_stage",
@@ -66,6 +79,12 @@ def upstream_of_kind(upstream: list[Upstream], kind: str) -> Upstream | None:
 def unmet_need(kind: str) -> str:
     """Why a stage of ``kind`` that needs no stage of the kind it runs on cannot run."""
     return f"the {kind} stage needs a {KINDS[kind].needs} stage (add one to its needs)"
+
+
+def unusable_need(kind: str, need: str, need_kind: str) -> str:
+    """Why a stage of ``kind`` cannot need stage ``need`` of ``need_kind`` (``StageKind.uses``)."""
+    uses = " and ".join(f"one {k} stage" for k in KINDS[kind].uses) or "no other stage"
+    return f"the {kind} stage cannot use {need_kind} stage {need!r} (it can use {uses})"
 
 
 def needed_upstream(kind: str, upstream: list[Upstream]) -> Upstream:

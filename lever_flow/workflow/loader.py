@@ -10,7 +10,7 @@ from typing import Any
 import pydantic
 import yaml
 
-from lever_flow.workflow.kinds import KINDS, unmet_need
+from lever_flow.workflow.kinds import KINDS, unmet_need, unusable_need
 from lever_flow.workflow.schema import Workflow
 
 Key = tuple[str, ...]
@@ -176,17 +176,35 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         else:
             params[name] = stage.params
     _check_explained_episodes(origin, workflow, params)
+    _check_demonstrations(origin, workflow, params)
     return LoadedWorkflow(path, workflow, params, document)
 
 
 def _check_needed_kinds(origin: _Origin, workflow: Workflow) -> None:
-    """A stage needs a stage of the kind it runs on (``StageKind.needs``): refused here, with the line,
-    rather than after the stages before it have trained."""
+    """A stage needs a stage of the kind it runs on (``StageKind.needs``), and only stages of the kinds it
+    uses, one of each (``StageKind.uses``): refused here, with the line, rather than after the stages
+    before it have trained."""
     for name, stage in workflow.stages.items():
-        needed = KINDS[stage.kind].needs if stage.kind in KINDS else None
-        if needed and needed not in [workflow.stages[n].kind for n in stage.needs]:
-            key = ("stages", name, "needs")  # or the stage's line, if it has no needs
-            raise WorkflowError(f"{origin.where(key)}: {'.'.join(key)}: {unmet_need(stage.kind)}")
+        kind = KINDS.get(stage.kind)
+        if kind is None:
+            continue
+        key = ("stages", name, "needs")  # or the stage's line, if it has no needs
+        where = f"{origin.where(key)}: {'.'.join(key)}"
+        kinds = [workflow.stages[n].kind for n in stage.needs]
+        if kind.needs and kind.needs not in kinds:
+            raise WorkflowError(f"{where}: {unmet_need(stage.kind)}")
+        if kind.uses is None:
+            continue
+        for need, need_kind in zip(stage.needs, kinds):
+            if need_kind not in kind.uses:
+                raise WorkflowError(f"{where}: {unusable_need(stage.kind, need, need_kind)}")
+        for used in kind.uses:
+            of_kind = [n for n, k in zip(stage.needs, kinds) if k == used]
+            if len(of_kind) > 1:
+                raise WorkflowError(
+                    f"{where}: the {stage.kind} stage can use one {used} stage, not "
+                    f"{' and '.join(map(repr, of_kind))}"
+                )
 
 
 def _check_explained_episodes(origin: _Origin, workflow: Workflow, params: dict) -> None:
@@ -211,3 +229,27 @@ def _check_explained_episodes(origin: _Origin, workflow: Workflow, params: dict)
                         f"{origin.where(dotted)}: {'.'.join(dotted)}: episode {beyond[0]} is not "
                         f"among the {count} episodes (0-{count - 1}) of deploy stage {need!r}"
                     )
+
+
+def _check_demonstrations(origin: _Origin, workflow: Workflow, params: dict) -> None:
+    """A train stage that needs a demonstrate stage trains on its episodes: of its horizon, and with a
+    share of every batch left to its own episodes (and the upstream stage's replay, if it fine-tunes)."""
+    for name, stage in workflow.stages.items():
+        if stage.kind != "train":
+            continue
+        kinds = {workflow.stages[n].kind: n for n in stage.needs}
+        if "demonstrate" not in kinds:
+            continue
+        train, demonstrate = params[name], params[kinds["demonstrate"]]
+        if train.task.horizon != demonstrate.task.horizon:
+            key = ("stages", name, "params", "task", "horizon")
+            raise WorkflowError(
+                f"{origin.where(key)}: {'.'.join(key)}: horizon={train.task.horizon}, but the demonstrations "
+                f"of stage {kinds['demonstrate']!r} have horizon={demonstrate.task.horizon} (one replay, one "
+                "horizon)"
+            )
+        try:
+            train.agent.check_demonstration_share(upstream="train" in kinds)
+        except ValueError as error:
+            key = ("stages", name, "params", "agent", "demonstrations", "batch_share")
+            raise WorkflowError(f"{origin.where(key)}: {'.'.join(key)}: {error}") from None

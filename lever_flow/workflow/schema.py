@@ -21,9 +21,10 @@ from pydantic import (
 
 from envs.hardware.robot import HardwareConfig
 from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
-from lever_flow.agent.config import AgentConfig, CollectorConfig
+from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
 
-STAGE_KINDS = ("train", "deploy", "explain")
+StageKindName = Literal["demonstrate", "train", "deploy", "explain"]
+STAGE_KINDS: tuple[str, ...] = StageKindName.__args__
 
 
 class KeyedValueError(ValueError):
@@ -35,11 +36,59 @@ class KeyedValueError(ValueError):
         self.key = key
 
 
-class TrainParams(BaseModel):
-    """A ``train`` stage: pretraining, or fine-tuning from the policy of the train stage it needs."""
+Backend = Literal["pybullet", "mujoco"]
+
+
+def _check_randomisation(backend: str, task: TaskConfig) -> None:
+    if task.randomization.enabled and backend != "mujoco":  # the PyBullet env refuses it
+        raise KeyedValueError(
+            ("task", "randomization", "enabled"),
+            f"backend {backend} cannot randomise dynamics (backend mujoco can)",
+        )
+
+
+def _set_elsewhere(params: Any, group: tuple[str, ...], keys: tuple[str, ...], where: str) -> None:
+    """Refuse ``keys`` of the parameter group ``group`` of a stage's raw ``params``: they are another
+    stage kind's to set (``where``, formatted with the ``key``, says whose), and would change nothing here."""
+    for part in group:
+        params = params.get(part) if isinstance(params, dict) else None
+    for key in keys:
+        if isinstance(params, dict) and key in params:
+            raise KeyedValueError((*group, key), f"not read by this stage: {where.format(key=key)}")
+
+
+class DemonstrateParams(BaseModel):
+    """A ``demonstrate`` stage: episodes of the scripted oracle (``envs.oracle``), recorded for the train
+    stages that need it."""
 
     model_config = ConfigDict(extra="forbid")
-    backend: Literal["pybullet", "mujoco"] = "pybullet"
+    backend: Backend = "pybullet"
+    # its ``episodes``: how many are recorded (batch_share and bc_weight are the train stage's agent's)
+    demonstrations: DemonstrationConfig = DemonstrationConfig()
+    task: TaskConfig = TaskConfig()
+    # episodes that start grasping the lever: as many as a train stage's (its agent's setting)
+    grasp_start_probability: Annotated[float, Field(ge=0, le=1)] = AgentConfig.grasp_start_probability
+    seed: Annotated[StrictInt, Field(ge=0)] = 0  # episode i resets with seed demonstration_seeds(seed)[i]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _only_the_count(cls, params: Any) -> Any:
+        where = "the train stage that needs this one sets it (agent.demonstrations.{key})"
+        _set_elsewhere(params, ("demonstrations",), ("batch_share", "bc_weight"), where)
+        return params
+
+    @model_validator(mode="after")
+    def _randomises_in_mujoco(self) -> DemonstrateParams:
+        _check_randomisation(self.backend, self.task)
+        return self
+
+
+class TrainParams(BaseModel):
+    """A ``train`` stage: pretraining, or fine-tuning from the policy of the train stage it needs; with
+    the demonstrations of the demonstrate stage it needs, if it needs one."""
+
+    model_config = ConfigDict(extra="forbid")
+    backend: Backend = "pybullet"
     agent: AgentConfig = AgentConfig()
     collector: CollectorConfig = CollectorConfig()  # where episodes are collected: this process, or workers
     task: TaskConfig = TaskConfig()
@@ -52,13 +101,16 @@ class TrainParams(BaseModel):
             collector.episodes_per_worker(info.data["agent"].episodes_per_cycle)
         return collector
 
+    @model_validator(mode="before")
+    @classmethod
+    def _not_the_count(cls, params: Any) -> Any:
+        where = "the demonstrate stage it needs records them (its demonstrations.episodes)"
+        _set_elsewhere(params, ("agent", "demonstrations"), ("episodes",), where)
+        return params
+
     @model_validator(mode="after")
     def _randomises_in_mujoco(self) -> TrainParams:
-        if self.task.randomization.enabled and self.backend != "mujoco":  # the PyBullet env refuses it
-            raise KeyedValueError(
-                ("task", "randomization", "enabled"),
-                f"backend {self.backend} cannot randomise dynamics (backend mujoco can)",
-            )
+        _check_randomisation(self.backend, self.task)
         return self
 
 
@@ -138,7 +190,7 @@ class ExplainParams(BaseModel):
 
 class Stage(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["train", "deploy", "explain"]
+    kind: StageKindName
     needs: list[str] = []
     params: dict[str, Any] = {}
 

@@ -1,4 +1,5 @@
-"""The ``train`` stage: pretrain, or fine-tune from the upstream train stage, tracked in MLflow."""
+"""The ``train`` stage: pretrain, or fine-tune from the upstream train stage, with or without the
+demonstrations of an upstream demonstrate stage, tracked in MLflow."""
 
 from __future__ import annotations
 
@@ -18,12 +19,14 @@ from envs import env_class
 from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow import tracking
 from lever_flow.agent.train import Agent, EpochMetrics, held_out_seeds, train
+from lever_flow.demonstrations import Demonstrations
 from lever_flow.episodes import run_episode, run_episodes, summary
 from lever_flow.review import TEST_EPISODES_DIR, log_episodes
 from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
 from lever_flow.workflow.schema import TrainParams
 
 CHECKPOINT = KINDS["train"].output  # artefact path of a train stage's checkpoint
+DEMONSTRATIONS = KINDS["demonstrate"].output  # ... and of a demonstrate stage's episodes
 
 
 def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, float]:
@@ -45,9 +48,25 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             with contextlib.closing(make_env()) as env:
                 zero_shot = summary(run_episodes(env, agent.state_policy(), seeds))
             mlflow.log_metric(tracking.METRIC_ZERO_SHOT_SUCCESS, zero_shot["success_rate"], step=0)
+        demonstrations = None
+        shown = upstream_of_kind(upstream, "demonstrate")
+        if shown is not None:  # learn from the oracle's episodes too (the engine tags their run)
+            from lever_flow.workflow.demonstrate_stage import demonstrations_dataset
+
+            recorded = Demonstrations.load(
+                mlflow.artifacts.download_artifacts(
+                    run_id=shown.run_id, artifact_path=DEMONSTRATIONS, dst_path=workdir
+                )
+            )
+            mlflow.log_input(demonstrations_dataset(recorded, shown.run_id), context="training")
+            demonstrations = recorded.episodes
         path = Path(workdir) / "agent.pt"
 
         def log_epoch(metrics: EpochMetrics, agent: Agent) -> None:
+            cloning = {
+                tracking.METRIC_TRAIN_BC_LOSS: metrics.bc_loss,
+                tracking.METRIC_TRAIN_BC_FILTER_RATE: metrics.bc_filter_rate,
+            }
             mlflow.log_metrics(
                 {
                     tracking.METRIC_TRAIN_SUCCESS: metrics.success_rate,
@@ -56,12 +75,20 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
                     "train/q_mean": metrics.q_mean,
                     "perf/env_steps_per_s": metrics.env_steps_per_s,
                     "perf/updates_per_s": metrics.updates_per_s,
+                    **{name: value for name, value in cloning.items() if value is not None},
                 },
                 step=metrics.epoch,
             )
             agent.save(path)
 
-        result = train(make_env, config, agent=agent, collection=params.collector, on_epoch=log_epoch)
+        result = train(
+            make_env,
+            config,
+            agent=agent,
+            collection=params.collector,
+            on_epoch=log_epoch,
+            demonstrations=demonstrations,
+        )
         agent = result.agent
         # with the replay: the checkpoint resumes exactly, and a fine-tune downstream draws on its episodes
         # (upstream_replay_share)
