@@ -86,6 +86,20 @@ VARIANTS = {
         "Q-filtered behaviour cloning (weight 1)",
         {"epochs": 10, "demonstrations": {"episodes": 100}},
     ),
+    "demos_bc10": Variant(
+        "demos, behaviour cloning weighted 10", {"epochs": 10, "demonstrations": {"bc_weight": 10.0}}
+    ),
+    "demos_share50_bc10": Variant(
+        "demos, half of every batch from them, cloning weighted 10",
+        {"epochs": 10, "demonstrations": {"batch_share": 0.5, "bc_weight": 10.0}},
+    ),
+    "demos_bc100": Variant(
+        "demos, behaviour cloning weighted 100", {"epochs": 10, "demonstrations": {"bc_weight": 100.0}}
+    ),
+    "demos_updates80_bc10": Variant(
+        "demos, cloning weighted 10, 80 updates a cycle",
+        {"epochs": 10, "updates_per_cycle": 80, "demonstrations": {"bc_weight": 10.0}},
+    ),
     "reach": Variant(
         "a quarter of the training episodes start reaching (open gripper 1-8 cm behind the handle), a "
         "quarter at home, half grasping",
