@@ -3,7 +3,6 @@ share of every batch, the Q-filtered behaviour cloning, and training without dem
 
 import dataclasses
 import functools
-import os
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from point_env import PointGoalEnv
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from test_her import T, coded_episodes, exact_match
-from test_workflow import ROOT, client, runs_of
+from test_workflow import ROOT, assert_refused, client, runs_of
 from torch import nn
 
 from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
@@ -509,21 +508,6 @@ TRAIN = "  t:\n    kind: train\n    needs: [d]\n"
     ],
 )
 def test_bad_demonstration_input_is_one_line_exit_2(tmp_path, monkeypatch, content, overrides, message):
-    from typer.testing import CliRunner
-
-    from cli import app
-
-    monkeypatch.chdir(tmp_path)
-    for name in [name for name in os.environ if name.startswith("MLFLOW_")]:
-        monkeypatch.delenv(name)
-    workflow = tmp_path / "bad.yaml"
-    workflow.write_text(content)
     assert yaml.safe_load(content)  # the row is valid YAML: what is refused is its content
-    args = ["run", str(workflow), "--dry-run"]
-    for override in overrides:
-        args += ["-S", override]
-    result = CliRunner().invoke(app, args)
-    assert result.exit_code == 2, (result.exception, result.output)
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and message in lines[0] and result.stdout == "", result.output
+    assert_refused(tmp_path, monkeypatch, content, overrides, message, ["run", "--dry-run"])
     assert not (tmp_path / "mlflow.db").exists()

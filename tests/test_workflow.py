@@ -447,6 +447,13 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
 def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, content, overrides, message):
     # in this process (the CLI's app, as a user's shell would reach it but without ~2 s of imports per row;
     # the tests above and tests/test_cli.py run the console script itself), on the default store in tmp_path
+    assert_refused(tmp_path, monkeypatch, content, overrides, message, ["run"])
+    assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
+
+
+def assert_refused(tmp_path, monkeypatch, content, overrides, message, command) -> None:
+    """``lever-flow COMMAND FILE -S ...`` on a workflow file holding ``content``, run in this process in
+    ``tmp_path`` (its default store): refused in one line holding ``message``, exit 2, nothing on stdout."""
     from typer.testing import CliRunner
 
     from cli import app
@@ -456,14 +463,13 @@ def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, content,
         monkeypatch.delenv(name)
     workflow = tmp_path / "bad.yaml"
     workflow.write_text(content)
-    args = ["run", str(workflow)]
+    args = [command[0], str(workflow), *command[1:]]
     for override in overrides:
         args += ["-S", override]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 2, (result.exception, result.output)  # an uncaught error would be exit 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0] and result.stdout == "", result.output
-    assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
 
 
 def test_an_empty_params_is_no_params_and_an_override_applies(tmp_path):
