@@ -321,3 +321,21 @@ def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_pat
     assert resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)
+
+
+class _Planted:
+    """What a hostile checkpoint would carry: an object whose unpickling runs code."""
+
+    def __reduce__(self):
+        return (print, ("this ran from a checkpoint",))
+
+
+def test_a_checkpoint_holding_objects_is_refused_in_one_line_and_runs_nothing(tmp_path, capsys):
+    from lever_flow.agent.train import CheckpointError, read_checkpoint
+
+    path = tmp_path / "agent.pt"
+    torch.save({"config": {}, "planted": _Planted()}, path)
+    with pytest.raises(CheckpointError, match="holds objects other than tensors and plain values") as refused:
+        read_checkpoint(path)
+    assert "\n" not in str(refused.value) and "train it again" in str(refused.value)
+    assert "this ran" not in capsys.readouterr().out

@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import logging
 import os
+import pickle
 import random
 import time
 from collections.abc import Callable, Sequence
@@ -16,7 +17,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import BaseCollector
 from torchrl.objectives import SoftUpdate
@@ -213,7 +214,7 @@ class Agent:
                     f"{path}: upstream_replay_share={config.upstream_replay_share} needs a checkpoint "
                     "saved with its replay buffer, and this one has none"
                 )
-            agent.upstream_episodes = state["replay"]
+            agent.upstream_episodes = episodes_from_plain(state["replay"])
         return agent
 
     def _load_policy_and_critic(self, state: dict) -> None:
@@ -241,14 +242,14 @@ class Agent:
             "rng": {
                 "torch": torch.get_rng_state(),
                 "replay": self.replay_generator.get_state(),
-                "numpy": np.random.get_state(),
-                "python": random.getstate(),
+                "numpy": numpy_rng_to_plain(np.random.get_state()),
+                "python": random.getstate(),  # a tuple of ints: plain
             },
         }
         if include_replay and self.replay is not None:
-            state["replay"] = self.replay.episodes()
+            state["replay"] = self.replay.episodes().to_dict()
         if include_replay and self.upstream_replay is not None:
-            state["upstream_replay"] = self.upstream_replay.episodes()
+            state["upstream_replay"] = self.upstream_replay.episodes().to_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -259,10 +260,10 @@ class Agent:
             setattr(self, name, value)
         torch.set_rng_state(state["rng"]["torch"])
         self.replay_generator.set_state(state["rng"]["replay"])
-        np.random.set_state(state["rng"]["numpy"])
+        np.random.set_state(numpy_rng_from_plain(state["rng"]["numpy"]))
         random.setstate(state["rng"]["python"])
-        self.saved_episodes = state.get("replay")
-        self.upstream_episodes = state.get("upstream_replay")
+        self.saved_episodes = episodes_from_plain(state.get("replay"))
+        self.upstream_episodes = episodes_from_plain(state.get("upstream_replay"))
 
     def save(self, path: str | Path, include_replay: bool = False) -> None:
         """Write the checkpoint whole or not at all: a Ctrl-C while writing leaves the previous one."""
@@ -297,14 +298,46 @@ def read_checkpoint(path: str | Path) -> dict:
     """The state ``Agent.save`` wrote to ``path``; a ``CheckpointError`` naming the file if it is not one."""
     if not Path(path).is_file():
         raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        state = torch.load(path, weights_only=False)
+    try:  # tensors and plain values only: a checkpoint from a shared store never runs code
+        state = torch.load(path, weights_only=True)
+    except pickle.UnpicklingError:  # objects beyond those: planted, or written before checkpoints were plain
+        raise CheckpointError(
+            f"{path}: holds objects other than tensors and plain values, which are not loaded (a checkpoint "
+            "written by lever-flow before 2026-12-17 does too: train it again to re-create it)"
+        ) from None
     except Exception as error:  # the unpickler fails on other files with whatever it met first
         raise CheckpointError(f"{path}: not a lever-flow checkpoint ({type(error).__name__})") from None
     missing = [key for key in CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
     if missing:
         raise CheckpointError(f"{path}: not a lever-flow checkpoint (it has no {', '.join(missing)})")
     return state
+
+
+def numpy_rng_to_plain(state: tuple) -> dict:
+    """numpy's legacy RNG state (its key array is no plain value) as plain values and a tensor."""
+    name, keys, position, has_gauss, cached = state
+    return {
+        "name": name,
+        "keys": torch.from_numpy(keys.astype(np.int64)),
+        "position": int(position),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached),
+    }
+
+
+def numpy_rng_from_plain(plain: dict) -> tuple:
+    keys = plain["keys"].numpy().astype(np.uint32)
+    return plain["name"], keys, plain["position"], plain["has_gauss"], plain["cached_gaussian"]
+
+
+def episodes_from_plain(plain: dict | None) -> TensorDictBase | None:
+    """Episodes [n, horizon] from the nested dict of tensors a checkpoint holds them as."""
+    if plain is None:
+        return None
+    first = plain
+    while isinstance(first, dict):
+        first = next(iter(first.values()))
+    return TensorDict(plain, batch_size=first.shape[:2])
 
 
 # --- factories ---------------------------------------------------------------------------------------
