@@ -12,7 +12,7 @@ from envs.sim import LeverSim, SimState
 
 
 class LeverEnv(gym.Env):
-    """Move the lever to the goal angle (SPEC §1). Dict observation, 4 actions in [-1, 1].
+    """Move the lever to the goal angle (docs/task.md). Dict observation, 4 actions in [-1, 1].
 
     Reset options (all optional): ``start`` ("home" | "grasp"), ``lever_angle``, ``goal`` (rad) and
     ``lever_position`` ((x, y) m) fix the episode's initial conditions instead of sampling them.

@@ -2,7 +2,7 @@
 
 Arm kinematics, inertias, limits and actuator figures are ROBOTIS's published values
 (shared/reference/robot.md); geometry is our own simple boxes, and everything about the lever is ours
-(SPEC §1). The URDF files under ``envs/assets`` are generated from this module (``python -m envs.urdf``),
+(docs/task.md). The URDF files under ``envs/assets`` are generated from this module (``python -m envs.urdf``),
 and the analytic kinematics read their joint origins from here, so nothing is written down twice.
 """
 

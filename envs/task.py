@@ -30,7 +30,7 @@ from envs.randomization import DynamicsRandomization
 OBSERVATION_SIZE = 19
 STATE_SIZE = OBSERVATION_SIZE + 1
 ACTION_SIZE = 4
-# Feature names of the 20-dim state in SPEC §1 order (used by explanation and logging).
+# Feature names of the 20-dim state in docs/task.md order (used by explanation and logging).
 STATE_NAMES = (
     *(f"{j}_pos" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
     *(f"{j}_vel" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
@@ -64,7 +64,7 @@ RESET_OPTIONS = ("start", "lever_angle", "goal", "lever_position")
 
 @dataclass(frozen=True)
 class TaskConfig:
-    """Everything that defines the task; defaults are the paper's numbers and ours from SPEC §1."""
+    """Everything that defines the task; defaults are the paper's numbers and ours from docs/task.md."""
 
     __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
 
@@ -118,7 +118,7 @@ class Episode:
     @property
     def heading(self) -> float:
         """Joint 1 faces the lever: theta1 = atan2(y_lever, x_lever), about joint 1's axis, so the arm moves
-        in the lever's plane (SPEC §1)."""
+        in the lever's plane (docs/task.md)."""
         return kinematics.heading_to(self.lever_position)
 
 
@@ -221,7 +221,7 @@ def sample_episode(rng: np.random.Generator, config: TaskConfig, options: dict |
     if unknown:
         raise ValueError(f"unknown reset option {unknown[0]!r}; expected one of {', '.join(RESET_OPTIONS)}")
     start = options.get("start")
-    if start is None:  # training starts half of its episodes grasping the lever (SPEC §1)
+    if start is None:  # training starts half of its episodes grasping the lever (docs/task.md)
         start = "home"
         grasp, reach = config.grasp_start_probability, config.reach_start_probability
         if grasp > 0 or reach > 0:  # no draw at all when every episode starts home
@@ -265,7 +265,7 @@ def observation(
     end_effector: np.ndarray,
     lever_angle: float,
 ) -> np.ndarray:
-    """The 19-dim observation in SPEC §1 order (the goal is appended separately)."""
+    """The 19-dim observation in docs/task.md order (the goal is appended separately)."""
     return np.concatenate(
         [
             joint_positions,

@@ -28,7 +28,7 @@ EE_MINUS_LEVER = slice(STATE_NAMES.index("ee_minus_lever_x"), STATE_NAMES.index(
 
 @dataclass
 class EpisodeRecord:
-    """Per-step arrays of one episode. ``states[t]`` is the 20-dim state (SPEC §1) the policy saw before
+    """Per-step arrays of one episode. ``states[t]`` is the 20-dim state (docs/task.md) the policy saw before
     ``actions[t]``; ``states[-1]`` is the final state, so there is one more state than actions."""
 
     states: np.ndarray  # (T + 1, 20) float32

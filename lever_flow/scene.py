@@ -100,7 +100,7 @@ def arm_poses(state: np.ndarray) -> dict[str, Pose]:
 
 
 def lever_poses(lever_position: np.ndarray, lever_angle: float) -> dict[str, Pose]:
-    """The lever's links: its base at ``lever_position``, its plane the arm's (SPEC §1)."""
+    """The lever's links: its base at ``lever_position``, its plane the arm's (docs/task.md)."""
     heading = heading_to(lever_position)
     root = (_axis_angle((0, 0, 1), heading), np.asarray(lever_position, dtype=float))
     return link_poses(LEVER, {_LEVER_JOINT: lever_angle}, root)

@@ -77,7 +77,7 @@ def test_lever_pose_reaches_both_back_ends_alike():
 def test_both_back_ends_move_the_fingers_alike_under_the_same_actions():
     """One gripper servo model in both back-ends: MuJoCo's fingers used to cross their whole stroke in one
     step where PyBullet's move at the servo's speed (one PyBullet policy lost a quarter of its MuJoCo
-    success to it: README, Benchmarks)."""
+    success to it: docs/benchmarks.md)."""
     rng = np.random.default_rng(5)
     pybullet_env, mujoco_env = LeverPyBulletEnv(), LeverMuJoCoEnv()
     finger_gaps = []

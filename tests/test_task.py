@@ -46,8 +46,8 @@ def test_every_sampled_lever_position_can_be_grasped_over_the_goal_range():
 
 
 def test_the_arm_turns_its_plane_through_the_lever():
-    """SPEC §1: the arm moves in the lever's plane. That plane holds joint 1's axis, 12 mm in front of the
-    base frame's origin: atan2 about the origin left a lever at bearing 0.5 rad 6 mm aside."""
+    """docs/task.md: the arm moves in the lever's plane. That plane holds joint 1's axis, 12 mm in front of
+    the base frame's origin: atan2 about the origin left a lever at bearing 0.5 rad 6 mm aside."""
     joint1_x = ARM.joint("joint1").xyz[0]
     for position in [(0.2, 0.05), (0.16, 0.12), (0.25, -0.11)]:
         episode = task.sample_episode(np.random.default_rng(3), CONFIG, {"lever_position": position})

@@ -1,4 +1,4 @@
-"""The lever's potentiometer, read from the Arduino over pyserial (SPEC §4's line protocol).
+"""The lever's potentiometer, read from the Arduino over pyserial (docs/hardware.md's line protocol).
 
 The Arduino streams ``L,<millis>,<adc>\\r\\n`` at 100 Hz and answers ``?`` with ``ID,lever-flow-lever,1``.
 A reader thread keeps the latest reading, so the control loop never waits on the serial port.

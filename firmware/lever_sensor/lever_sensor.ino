@@ -1,4 +1,4 @@
-// lever-flow lever sensor: the lever's potentiometer on A0, streamed over USB serial (SPEC §4).
+// lever-flow lever sensor: the lever's potentiometer on A0, streamed over USB serial (docs/hardware.md).
 //
 //   115200 baud, 8N1.  Every 10 ms (100 Hz):  L,<millis>,<adc>\r\n   (adc 0..1023)
 //   A line "?" is answered with:             ID,lever-flow-lever,1\r\n

@@ -1,4 +1,4 @@
-"""Every default of the agent in one place: SPEC §2 (the paper's table, the HER reference code's defaults)."""
+"""Every default of the agent in one place (docs/agent.md): the paper's table, the HER reference code's."""
 
 from __future__ import annotations
 

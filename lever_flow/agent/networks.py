@@ -65,8 +65,8 @@ class GoalPolicy(nn.Module):
 
 
 class StatePolicy(nn.Module):
-    """The policy artefact: the 20-dim state (SPEC §1 order: 19 observation entries, then the goal) -> the
-    4-dim action. Plain ``torch.nn.Module``, exportable with ``torch.export``, explainable by SHAP."""
+    """The policy artefact: the 20-dim state (in docs/task.md's order: 19 observation entries, then the goal)
+    -> the 4-dim action. Plain ``torch.nn.Module``, exportable with ``torch.export``, explainable by SHAP."""
 
     def __init__(self, policy: GoalPolicy, observation_size: int):
         super().__init__()
