@@ -300,7 +300,10 @@ def read_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"no checkpoint at {path}")
     try:  # tensors and plain values only: a checkpoint from a shared store never runs code
         state = torch.load(path, weights_only=True)
-    except pickle.UnpicklingError:  # objects beyond those: planted, or written before checkpoints were plain
+    except pickle.UnpicklingError as error:
+        if "Unsupported global" not in str(error):  # not a pickle of objects: not a checkpoint at all
+            raise CheckpointError(f"{path}: not a lever-flow checkpoint (UnpicklingError)") from None
+        # objects beyond tensors and plain values: planted, or written before checkpoints were plain
         raise CheckpointError(
             f"{path}: holds objects other than tensors and plain values, which are not loaded (a checkpoint "
             "written by lever-flow before 2026-12-17 does too: train it again to re-create it)"
