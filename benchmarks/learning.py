@@ -13,7 +13,8 @@ not counted in the wall time.
 
 One table of variant x seed: held-out success with its 95 % interval (Wilson), split by start (home: reach,
 grasp, then move; grasp: start holding the handle), the training episodes it took to reach 0.9 and 0.95
-held-out (first held-out point at or above; '-' if never), wall time, floor and their ratio; then a line
+held-out (first held-out point at or above; '-' if never), wall time, floor and their ratio, and the paper's
+five test episodes in PyBullet as a train stage runs them (solved, and the largest final error); then a line
 per variant (medians), the floor lines, the learning curves saved as a PNG (against episodes and against
 wall time) and a final JSON line.
 
@@ -25,6 +26,7 @@ machine has two cores: one training at a time) and a re-run of the same code tra
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -38,10 +40,11 @@ from train_pybullet import Floor, PhysicsClock, chained, held_out_summary
 from transfer import code_fingerprint, positive
 
 from envs.pybullet_sim import LeverPyBulletEnv
-from envs.task import TaskConfig
+from envs.task import PAPER_TEST_EPISODES, TaskConfig
 from lever_flow.agent.config import AgentConfig, DemonstrationConfig
 from lever_flow.agent.train import demonstration_seeds, train
 from lever_flow.demonstrations import record
+from lever_flow.episodes import run_episode
 
 THRESHOLDS = (0.9, 0.95)
 
@@ -99,6 +102,12 @@ VARIANTS = {
     "demos_updates80_bc10": Variant(
         "demos, cloning weighted 10, 80 updates a cycle",
         {"epochs": 10, "updates_per_cycle": 80, "demonstrations": {"bc_weight": 10.0}},
+    ),
+    "cycles30_wide": Variant(
+        "cycles30_updates20, the training episodes' lever 0.17-0.27 m away (the test episodes lie at 0.18 "
+        "and 0.26, the ends of the task's range)",
+        {"episodes_per_epoch": 60, "updates_per_cycle": 20},
+        task={"lever_distance": (0.17, 0.27)},
     ),
     "reach": Variant(
         "a quarter of the training episodes start reaching (open gripper 1-8 cm behind the handle), a "
@@ -177,6 +186,7 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
         demonstrations=demonstrations.episodes if demonstrations is not None else None,
     )
     final = curve.add(result.agent)
+    test = paper_test(evaluation_env, result.agent)
     wall = curve.points[-1]["wall_s"]
     floor.close()
     agent = result.agent
@@ -192,6 +202,7 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
         "episodes": agent.episodes,
         "updates": agent.updates,
         "held_out": {k: final[k] for k in final if k not in ("epoch", "episodes", "wall_s")},
+        "test_final_errors": test,
         "curve": [{k: p[k] for k in ("epoch", "episodes", "wall_s", "success_rate")} for p in curve.points],
         "wall_s": wall,
         "floor_s": round(floor_s, 1),
@@ -204,6 +215,16 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
         "demonstration_success": demonstrations.success_rate if demonstrations is not None else None,
         "code": code_fingerprint(),
     }
+
+
+def paper_test(make_env, agent) -> list[float]:
+    """Final |angle - goal| of the paper's five test episodes, run as a train stage runs them."""
+    with contextlib.closing(make_env()) as env:
+        policy = agent.state_policy()
+        return [
+            round(run_episode(env, policy, seed=i, options=o).final_error, 4)
+            for i, o in enumerate(PAPER_TEST_EPISODES)
+        ]
 
 
 def episodes_to(curve: list[dict], threshold: float) -> int | None:
@@ -304,6 +325,15 @@ def at_wall(curve: list[dict], seconds: float) -> float | None:
     return reached[-1] if reached else None
 
 
+def test_cells(run: dict) -> str:
+    """The paper's five test episodes solved, and the largest final error among them (rad)."""
+    errors = run.get("test_final_errors")  # runs cached before the column was added have none
+    if errors is None:
+        return f"{'-':>4} {'-':>6}"
+    solved = sum(e < TaskConfig.success_threshold for e in errors)
+    return f"{solved:>2}/{len(errors)} {max(errors):>6.3f}"
+
+
 def report(runs: list[dict], args) -> None:
     # equal wall time: every run scored at the median wall time of the quickest variant in the table
     walls = {r["variant"]: [] for r in runs}
@@ -313,7 +343,7 @@ def report(runs: list[dict], args) -> None:
     header = (
         f"{'variant':<20} {'seed':>4} {'episodes':>8} {'held-out':>9} {'95 % interval':>13} {'home':>5} "
         f"{'grasp':>5} {'ep->0.9':>7} {'ep->0.95':>8} {f'@{equal_wall:.0f} s':>7} {'wall s':>7} "
-        f"{'floor s':>7} {'x floor':>7}"
+        f"{'floor s':>7} {'x floor':>7} {'test':>4} {'worst':>6}"
     )
     print("\n" + header)
 
@@ -330,7 +360,7 @@ def report(runs: list[dict], args) -> None:
             f"{h.get('success_rate_home', nan):>5.2f} {h.get('success_rate_grasp', nan):>5.2f} "
             f"{cell(episodes_to(r['curve'], 0.9)):>7} {cell(episodes_to(r['curve'], 0.95)):>8} "
             f"{cell(at_wall(r['curve'], equal_wall)):>7} "
-            f"{r['wall_s']:>7.0f} {r['floor_s']:>7.0f} {r['wall_over_floor']:>7.2f}"
+            f"{r['wall_s']:>7.0f} {r['floor_s']:>7.0f} {r['wall_over_floor']:>7.2f} {test_cells(r)}"
         )
     summaries = {}
     for name in dict.fromkeys(r["variant"] for r in runs):
