@@ -430,8 +430,8 @@ def emulate(
     fault: Annotated[
         list[str] | None,
         typer.Option(
-            help="Inject a fault: lever-silent, servo-error:ID or servo-silent:ID, from the start or "
-            "@SECONDS after the torque first goes on (e.g. servo-error:13@2). Repeatable."
+            help="Inject a fault: lever-silent, lever-rail, servo-error:ID or servo-silent:ID, from the "
+            "start or @SECONDS after the torque first goes on (e.g. servo-error:13@2). Repeatable."
         ),
     ] = None,
     adc_zero: Annotated[

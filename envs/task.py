@@ -277,11 +277,19 @@ def observation(
     ).astype(np.float32)
 
 
+class NonFiniteAction(ValueError):
+    """An action with a NaN or an infinity: refused before any joint moves."""
+
+
 def joint_targets(
     arm_positions: np.ndarray, action: np.ndarray, config: TaskConfig
 ) -> tuple[np.ndarray, float]:
-    """Targets for joints 2–4 (current + a_s·a, within limits) and the fingers (a4 >= 0 opens)."""
-    action = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+    """Targets for joints 2–4 (current + a_s·a, within limits) and the fingers (a4 >= 0 opens);
+    ``NonFiniteAction`` for an action that is not all numbers (a NaN would otherwise close the gripper)."""
+    action = np.asarray(action, dtype=float)
+    if not np.all(np.isfinite(action)):
+        raise NonFiniteAction(f"the policy's action {np.round(action, 3).tolist()} is not finite")
+    action = np.clip(action, -1.0, 1.0)
     targets = np.clip(
         arm_positions[1:4] + config.action_scale * action[:3],
         kinematics.ARM_LOWER,

@@ -4,6 +4,7 @@ ports closed, and clear messages for missing and busy ports."""
 
 import dataclasses
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -24,7 +25,7 @@ from envs.hardware.lever_sensor import adc_to_angle, angle_to_adc, parse_line
 from envs.hardware.robot import LOWER, UPPER, HardwareConfig, Robot, safe_goals
 from envs.hardware.sim import hardware_env
 from envs.kinematics import heading_to
-from envs.task import PAPER_TEST_EPISODES, TaskConfig
+from envs.task import PAPER_TEST_EPISODES, NonFiniteAction, TaskConfig
 from lever_flow.episodes import run_episode
 
 CONFIG = HardwareConfig()
@@ -92,6 +93,91 @@ def test_goals_stay_within_joint_limits_and_the_largest_step():
     assert goals[2] == pytest.approx(-0.1) and goals[3] == pytest.approx(0.05)
     assert goals[4] == pytest.approx(UPPER[4])  # the gripper: its range, no step limit
     assert np.all(goals >= LOWER) and np.all(goals <= UPPER)
+
+
+def test_the_joint_limits_come_last_even_for_a_servo_already_past_them():
+    # a servo that measures past its limit (drifted, or pushed): the step from it must not carry it further
+    measured = np.array([0.0, UPPER[1] + 0.2, LOWER[2] - 0.2, 0.0, 0.0])
+    goals = safe_goals(np.array([0.0, UPPER[1] + 1.0, LOWER[2] - 1.0, 0.0, 0.0]), measured, max_step=0.1)
+    assert goals[1] == pytest.approx(UPPER[1]) and goals[2] == pytest.approx(LOWER[2])
+    assert np.all(goals >= LOWER) and np.all(goals <= UPPER)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_a_goal_that_is_not_a_number_is_refused_naming_the_servo(bad):
+    goals = np.array([0.0, 0.0, bad, 0.0, 0.0])
+    with pytest.raises(HardwareError, match=f"refused a goal of {bad} rad for joint3: nothing was sent"):
+        safe_goals(goals, np.zeros(5), max_step=0.1)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("max_step", -1.0, "max_step=-1.0 must be positive and at most 0.5"),
+        ("max_step", 0.0, "max_step=0.0 must be positive"),
+        ("max_step", float("nan"), "max_step=nan must be positive"),
+        ("max_step", 2.0, "max_step=2.0 must be positive and at most 0.5"),
+        ("reset_step", 0.2, "reset_step=0.2 must not exceed max_step=0.1"),
+        ("lever_timeout", float("inf"), "lever_timeout=inf must be positive and at most 1"),
+        ("placement_timeout", -5.0, "placement_timeout=-5.0 must be positive"),
+        ("placement_tolerance", float("nan"), "placement_tolerance=nan must be positive"),
+        ("identify_timeout", 0.0, "identify_timeout=0.0 must be positive"),
+        (
+            "servo_ids",
+            (11, 12, 13, 14, 14),
+            "servo_ids=(11, 12, 13, 14, 14) must be 5 different Dynamixel IDs",
+        ),
+        ("servo_ids", (11, 12, 13, 14, 300), "must be 5 different Dynamixel IDs (0..252)"),
+        ("lever_position", (float("nan"), 0.0), "lever_position=(nan, 0.0) must be finite"),
+        ("dynamixel_port", "", "dynamixel_port is empty"),
+        ("lever_baud", 0, "lever_baud=0 must be positive"),
+    ],
+)
+def test_every_safety_limit_is_checked_when_the_config_is_made(field, value, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        HardwareConfig(**{field: value})
+
+
+def test_a_step_the_servo_cannot_follow_in_one_control_period_is_refused():
+    HardwareConfig(max_step=0.24).check_control_period(0.05)  # 4.8 rad/s x 0.05 s
+    with pytest.raises(ValueError, match=r"max_step=0.3 rad is more than an XM430 can turn in one control"):
+        HardwareConfig(max_step=0.3).check_control_period(0.05)
+
+
+def test_a_lever_reading_past_its_stops_ends_the_episode_as_a_sensor_fault():
+    # the potentiometer's wiper loses contact mid-episode: ADC 1023, 2.36 rad against stops at +-1.3
+    with EmulatorProcess(CONFIG, faults=("lever-rail@1",)) as emulator:
+        env = hardware_env(emulator.config, TASK, emulated=True)
+        try:
+            with pytest.raises(HardwareError, match=r"reads \+2.36 rad \(ADC 1023\), past the lever's stops"):
+                run_episode(env, Still(), options=FACING)
+        finally:
+            env.close()
+        assert torque_states(emulator) == dict.fromkeys(xm430.SERVO_IDS, 0)
+        assert torque_went_on_and_off(emulator)
+
+
+class NotANumber(torch.nn.Module):
+    """A policy that has diverged."""
+
+    def forward(self, state):
+        return torch.full((state.shape[0], 4), float("nan"))
+
+
+def test_a_policy_action_that_is_not_a_number_moves_nothing_and_leaves_the_torque_off():
+    with EmulatorProcess(CONFIG) as emulator:
+        env = hardware_env(emulator.config, TASK, emulated=True)
+        try:
+            env.reset(options=FACING)
+            before = env.sim.robot.observe().positions
+            with pytest.raises(NonFiniteAction, match=r"the policy's action \[nan, nan, nan, nan\] is not"):
+                run_episode(env, NotANumber(), options=FACING)
+            after = env.sim.robot.observe().positions
+        finally:
+            env.close()
+        # the reset walked the arm to the same start pose, and the NaN step sent nothing after it
+        assert np.max(np.abs(after[:4] - before[:4])) < 0.03
+        assert torque_states(emulator) == dict.fromkeys(xm430.SERVO_IDS, 0)
 
 
 def test_a_missing_port_is_named():
@@ -178,7 +264,7 @@ CTRL_C_SCRIPT = textwrap.dedent(
     import signal, sys, torch
     from envs.hardware.robot import HardwareConfig
     from envs.hardware.sim import hardware_env
-    from envs.task import PAPER_TEST_EPISODES, TaskConfig
+    from envs.task import PAPER_TEST_EPISODES, NonFiniteAction, TaskConfig
     from lever_flow.episodes import run_episode
 
     class Still(torch.nn.Module):

@@ -304,6 +304,14 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
     assert listing.returncode == 0 and "CACHED" in listing.stdout and "smoke" in listing.stdout
 
 
+def test_an_unsafe_limit_is_refused_by_a_dry_run_too(tmp_path, monkeypatch):
+    message = "stages.d.params.hardware: max_step=-1.0 must be positive and at most 0.5"
+    assert_refused(tmp_path, monkeypatch, DEPLOY, ["d.hardware.max_step=-1"], message, ["run", "--dry-run"])
+
+
+DEPLOY = "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    needs: [a]\n"
+
+
 @pytest.mark.parametrize(
     ("content", "overrides", "message"),
     [
@@ -441,6 +449,19 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
             "name: x\nstages:\n  d: {kind: deploy}\n",
             [],
             ":3: stages.d.needs: the deploy stage needs a train stage",
+        ),
+        # safety limits: a negative step would drive every joint 1 rad a step past its limits
+        (DEPLOY, ["d.hardware.max_step=-1"], "stages.d.params.hardware: max_step=-1.0 must be positive"),
+        (
+            DEPLOY,
+            ["d.hardware.lever_timeout=.inf"],
+            "hardware: lever_timeout=inf must be positive and at most 1",
+        ),
+        (DEPLOY, ["d.hardware.max_step=.nan"], "stages.d.params.hardware: max_step=nan must be positive"),
+        (
+            DEPLOY,
+            ["d.hardware.max_step=0.3"],
+            "hardware: max_step=0.3 rad is more than an XM430 can turn in one control period (4.8 rad/s",
         ),
     ],
 )

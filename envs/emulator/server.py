@@ -22,13 +22,13 @@ import numpy as np
 from envs.emulator import protocol2 as p2
 from envs.emulator.bus import Bus, Servo
 from envs.hardware import xm430
-from envs.hardware.lever_sensor import IDENTITY, LINE_PERIOD, angle_to_adc
+from envs.hardware.lever_sensor import ADC_MAX, IDENTITY, LINE_PERIOD, angle_to_adc
 from envs.hardware.robot import HardwareConfig
 from envs.kinematics import heading_to
 from envs.mujoco_sim import MuJoCoSim
 from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN, HOME
 
-FAULT_KINDS = ("lever-silent", "servo-error", "servo-silent")
+FAULT_KINDS = ("lever-silent", "lever-rail", "servo-error", "servo-silent")
 OVERHEATING = 1 << 2  # the hardware error an injected servo fault reports
 _FAULT = re.compile(r"^(?P<kind>[a-z-]+)(?::(?P<id>\d+))?(?:@(?P<after>\d+(?:\.\d*)?))?$")
 
@@ -103,6 +103,7 @@ class Emulator:
         self._torque_since: float | None = None
         self._torque_seen = {servo_id: False for servo_id in self.servos}
         self._lever_silent = False
+        self._lever_rail = False  # the potentiometer's wiper lost contact: the ADC reads the supply rail
         self._running = True
 
     # --- physics ----------------------------------------------------------------------------------
@@ -154,7 +155,11 @@ class Emulator:
         if self._lever_silent:
             return
         c = self.config
-        adc = angle_to_adc(self.sim.state().lever_angle, c.adc_zero, c.rad_per_count)
+        adc = (
+            ADC_MAX
+            if self._lever_rail
+            else angle_to_adc(self.sim.state().lever_angle, c.adc_zero, c.rad_per_count)
+        )
         _send(self._lever, f"L,{int(now * 1000) % 2**32},{adc}\r\n".encode())
 
     def _report_torque(self) -> None:
@@ -174,6 +179,8 @@ class Emulator:
             self.faults.remove(fault)
             if fault.kind == "lever-silent":
                 self._lever_silent = True
+            elif fault.kind == "lever-rail":
+                self._lever_rail = True
             elif fault.kind == "servo-silent":
                 self.servos[fault.servo_id].silent = True
             else:

@@ -13,11 +13,14 @@ from dataclasses import dataclass
 import serial
 
 from envs.hardware.errors import HardwareError, open_serial
+from envs.params import LEVER_LIMIT
 
 IDENTITY = "ID,lever-flow-lever,1"
 IDENTIFY = b"?\n"
 ADC_MAX = 1023
 LINE_PERIOD = 0.01  # s: the sketch's 100 Hz
+# rad past the lever's mechanical stops that a reading may lie (calibration and play); further is a fault
+STOP_MARGIN = 0.1
 
 
 @dataclass(frozen=True)
@@ -105,7 +108,13 @@ class LeverSensor:
         if age > max_age:
             silent = f"silent for {age:.2f} s" if reading is not None else "has sent no reading"
             raise HardwareError(f"lever sensor on {self.port} {silent} (watchdog limit {max_age:g} s)")
-        return adc_to_angle(reading.adc, *self._calibration)
+        angle = adc_to_angle(reading.adc, *self._calibration)
+        if abs(angle) > LEVER_LIMIT + STOP_MARGIN:
+            raise HardwareError(
+                f"lever sensor on {self.port} reads {angle:+.2f} rad (ADC {reading.adc}), past the lever's "
+                f"stops at +-{LEVER_LIMIT:g} rad: a sensor fault (check wiring, adc_zero and rad_per_count)"
+            )
+        return angle
 
     def send(self, line: str) -> None:
         """A command line to the sensor (the emulator also takes ``P,<x>,<y>,<angle>``: place the lever)."""

@@ -1,9 +1,11 @@
 """The real OpenMANIPULATOR-X and its lever sensor behind one small interface (in the spirit of LeRobot's
 ``Robot``): connect, observe, act, disconnect — with the safety rules enforced here, below any policy.
 
-Safety: every goal is clipped to the joint limits and to ``max_step`` from the measured position; a servo
-that does not answer or reports a hardware error, or a lever sensor silent for longer than
-``lever_timeout``, makes the arm hold where it is and raises ``HardwareError``; ``disconnect`` turns the
+Safety: every limit in ``HardwareConfig`` is checked when it is made; a goal that is not a number is refused,
+every other is clipped to ``max_step`` from the measured position and then, last, to the joint limits; a
+servo that does not answer or reports a hardware error, a lever sensor silent for longer than
+``lever_timeout``, or one that reads the lever past its mechanical stops, makes the arm hold where it is and
+raises ``HardwareError``; ``disconnect`` turns the
 torque off and closes both ports, and runs on every way out (``with Robot(...)``, exceptions, Ctrl-C).
 """
 
@@ -18,7 +20,7 @@ from envs.hardware import xm430
 from envs.hardware.dynamixel import DynamixelBus
 from envs.hardware.errors import HardwareError
 from envs.hardware.lever_sensor import ADC_MAX, LeverSensor
-from envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN
+from envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN, XM430_MAX_SPEED
 
 
 @dataclass(frozen=True)
@@ -43,10 +45,49 @@ class HardwareConfig:
     placement_timeout: float = 120.0  # s the operator has to put the lever there
 
     def __post_init__(self):
+        for name in ("dynamixel_port", "lever_port"):
+            if not getattr(self, name):
+                raise ValueError(f"{name} is empty: name the serial port")
+        for name in ("dynamixel_baud", "lever_baud"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        ids = self.servo_ids
+        if len(set(ids)) != len(ids) or not all(0 <= i <= MAX_ID for i in ids):
+            raise ValueError(f"servo_ids={self.servo_ids} must be 5 different Dynamixel IDs (0..{MAX_ID})")
+        if not all(math.isfinite(v) for v in self.lever_position):
+            raise ValueError(f"lever_position={self.lever_position} must be finite")
         if not 0 <= self.adc_zero <= ADC_MAX:  # also refuses nan
             raise ValueError(f"adc_zero={self.adc_zero} is not a reading (0..{ADC_MAX})")
         if not math.isfinite(self.rad_per_count) or self.rad_per_count == 0:  # negative: a reversed pot
             raise ValueError(f"rad_per_count={self.rad_per_count} must be finite and not 0")
+        for name, bound in BOUNDS.items():
+            value = getattr(self, name)
+            if not 0 < value <= bound:  # also refuses nan
+                raise ValueError(f"{name}={value} must be positive and at most {bound:g}")
+        if self.reset_step > self.max_step:
+            raise ValueError(f"reset_step={self.reset_step} must not exceed max_step={self.max_step}")
+
+    def check_control_period(self, control_period: float) -> None:
+        """ValueError unless a servo can follow ``max_step`` in one ``control_period``: a larger step is a
+        goal the servo lags behind, so the step limit would no longer bound how far the arm moves."""
+        reachable = XM430_MAX_SPEED * control_period
+        if self.max_step > reachable:
+            raise ValueError(
+                f"max_step={self.max_step} rad is more than an XM430 can turn in one control period "
+                f"({XM430_MAX_SPEED:g} rad/s x {control_period:g} s = {reachable:.3g} rad)"
+            )
+
+
+MAX_ID = 252  # the largest Dynamixel ID (253 and up are reserved, 254 broadcasts)
+# upper bounds of the limits (a watchdog that waits seconds, or a step of a turn, is no limit at all)
+BOUNDS = {
+    "max_step": 0.5,  # rad per command; also bound by the servo's speed (check_control_period)
+    "reset_step": 0.5,  # rad per control period
+    "lever_timeout": 1.0,  # s
+    "identify_timeout": 60.0,  # s
+    "placement_tolerance": 0.2,  # rad
+    "placement_timeout": 3600.0,  # s
+}
 
 
 @dataclass(frozen=True)
@@ -66,10 +107,16 @@ LOWER, UPPER = _limits()  # servo goals never leave these (the gripper's in serv
 
 
 def safe_goals(goals: np.ndarray, measured: np.ndarray, max_step: float) -> np.ndarray:
-    """``goals`` within the joint limits and, for the arm joints, within ``max_step`` of ``measured``."""
-    safe = np.clip(np.asarray(goals, dtype=float), LOWER, UPPER)
-    safe[:4] = np.clip(safe[:4], measured[:4] - max_step, measured[:4] + max_step)
-    return safe
+    """``goals`` for the arm joints within ``max_step`` of ``measured``, then all within the joint limits:
+    the limits' clip comes last, so nothing after it can move a goal past them. HardwareError for a goal
+    that is not a number (nothing is sent)."""
+    goals = np.array(goals, dtype=float)
+    if not np.all(np.isfinite(goals)):
+        bad = int(np.flatnonzero(~np.isfinite(goals))[0])
+        name = xm430.SERVO_NAMES[bad]
+        raise HardwareError(f"refused a goal of {goals[bad]} rad for {name}: nothing was sent")
+    goals[:4] = np.clip(goals[:4], measured[:4] - max_step, measured[:4] + max_step)
+    return np.clip(goals, LOWER, UPPER)
 
 
 class Robot:

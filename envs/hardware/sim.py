@@ -39,6 +39,7 @@ class HardwareSim:
         emulated: bool = False,
         say: Callable[[str], None] = print,
     ) -> None:
+        config.check_control_period(control_period)
         self.config, self.period, self.emulated, self.say = config, control_period, emulated, say
         self.robot = Robot(config)
         self.robot.connect()

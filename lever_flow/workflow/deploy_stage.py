@@ -10,6 +10,7 @@ import numpy as np
 from envs.emulator.process import EmulatorProcess
 from envs.hardware.errors import HardwareError
 from envs.hardware.sim import hardware_env
+from envs.task import NonFiniteAction
 from lever_flow import review, tracking
 from lever_flow.agent.train import Agent
 from lever_flow.episodes import EpisodeRecord, run_episode
@@ -48,7 +49,7 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
     except BaseException as error:
         if records:  # a fault or Ctrl-C part-way: the episodes the arm finished stay reviewable
             review.log_episodes(records, review.DEPLOY_EPISODES_DIR)
-        if isinstance(error, HardwareError):
+        if isinstance(error, (HardwareError, NonFiniteAction)):  # the arm is already torqued off
             raise WorkflowError(f"deploy: {error}") from None
         raise
     finally:

@@ -147,6 +147,10 @@ class DeployParams(BaseModel):
     def _no_randomisation(self) -> DeployParams:
         if self.task.randomization.enabled:
             raise ValueError("task.randomization cannot be enabled: the real world is not randomised")
+        try:
+            self.hardware.check_control_period(self.task.control_period)
+        except ValueError as error:
+            raise ValueError(f"hardware: {error}") from None
         return self
 
 
