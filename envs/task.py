@@ -288,7 +288,8 @@ def joint_targets(
     ``NonFiniteAction`` for an action that is not all numbers (a NaN would otherwise close the gripper)."""
     action = np.asarray(action, dtype=float)
     if not np.all(np.isfinite(action)):
-        raise NonFiniteAction(f"the policy's action {np.round(action, 3).tolist()} is not finite")
+        shown = np.round(action, 3).tolist()
+        raise NonFiniteAction(f"the policy's action {shown} is not finite: no joint moved")
     action = np.clip(action, -1.0, 1.0)
     targets = np.clip(
         arm_positions[1:4] + config.action_scale * action[:3],
