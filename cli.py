@@ -12,6 +12,7 @@ import typer
 from typer.core import TyperGroup
 
 from envs import BACKENDS
+from lever_flow import stopping
 
 
 class Commands(TyperGroup):
@@ -209,17 +210,17 @@ def train(
         )
     except KeyboardInterrupt:
         if saved_epoch is None:
-            typer.echo("interrupted before the first epoch ended: no checkpoint written", err=True)
+            typer.echo(f"{stopping.name()} before the first epoch ended: no checkpoint written", err=True)
         else:
             same_simulator = (f" --backend {backend.value}" if backend is not Backend.pybullet else "") + (
                 " --randomize" if randomize else ""
             )
             typer.echo(
-                f"interrupted: {checkpoint} holds epoch {saved_epoch} of {config.epochs}; "
+                f"{stopping.name()}: {checkpoint} holds epoch {saved_epoch} of {config.epochs}; "
                 f"`lever-flow train --resume --checkpoint {checkpoint}{same_simulator}` finishes the run",
                 err=True,
             )
-        raise typer.Exit(130) from None
+        raise typer.Exit(stopping.exit_code()) from None
     typer.echo(f"final test success {result.success_rate:.2f}; checkpoint {checkpoint}")
 
 
@@ -252,8 +253,8 @@ def _has_display() -> bool:
 def _interrupted(error, then: str) -> None:
     """Ctrl-C in a workflow run: what it stopped, and ``then``, how to go on."""
     stage = f"stage {error.stage}, " if error.stage else ""
-    typer.echo(f"interrupted: workflow run {error.run_id} ({stage}marked KILLED); {then}", err=True)
-    raise typer.Exit(130)
+    typer.echo(f"{stopping.name()}: workflow run {error.run_id} ({stage}marked KILLED); {then}", err=True)
+    raise typer.Exit(stopping.exit_code())
 
 
 @app.command()
@@ -350,8 +351,8 @@ def sweep(
     except WorkflowError as error:
         _fail(str(error))
     except KeyboardInterrupt:
-        typer.echo("error: interrupted; the sweep's runs are marked KILLED", err=True)
-        raise typer.Exit(130) from None
+        typer.echo(f"error: {stopping.name()}; the sweep's runs are marked KILLED", err=True)
+        raise typer.Exit(stopping.exit_code()) from None
     typer.echo(format_table(result.summary))
     typer.echo(f"sweep run {result.run_id}")
     if result.failed:
@@ -450,6 +451,9 @@ def emulate(
             metavar="SECONDS",
         ),
     ] = 0.0,
+    exit_with_parent: Annotated[
+        bool, typer.Option(help="Stop when the process that started it ends (a deploy's emulator).")
+    ] = False,
 ) -> None:
     """Emulate the arm's servo bus and lever sensor on two pseudo-terminals, MuJoCo behind them.
 
@@ -482,7 +486,7 @@ def emulate(
             except ValueError as error:
                 _fail(f"{option}: {error}")
     try:
-        emulator = Emulator(config, faults, log=say, late=late)
+        emulator = Emulator(config, faults, log=say, late=late, exit_with_parent=exit_with_parent)
     except ValueError as error:
         _fail(f"--late: {error}")
     signal.signal(signal.SIGTERM, lambda *_: emulator.stop())
@@ -608,6 +612,7 @@ def runs(
 
 def console_script() -> None:
     """``lever-flow``."""
+    stopping.stop_like_ctrl_c()
     app()
 
 

@@ -109,6 +109,11 @@ VARIANTS = {
         {"episodes_per_epoch": 60, "updates_per_cycle": 20},
         task={"lever_distance": (0.17, 0.27)},
     ),
+    "gripper_free": Variant(
+        "cycles30_updates20, no action penalty on the gripper command (its sign opens or closes; the "
+        "penalty holds it near 0)",
+        {"episodes_per_epoch": 60, "updates_per_cycle": 20, "gripper_action_l2": 0.0},
+    ),
     "reach": Variant(
         "a quarter of the training episodes start reaching (open gripper 1-8 cm behind the handle), a "
         "quarter at home, half grasping",

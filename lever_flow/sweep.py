@@ -18,7 +18,7 @@ import mlflow
 import numpy as np
 from mlflow.entities import RunStatus
 
-from lever_flow import tracking
+from lever_flow import stopping, tracking
 from lever_flow.workflow.engine import ERROR_TAG, content_hash, error_line, run_workflow, stage_results
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError, load_workflow
 
@@ -419,7 +419,7 @@ def _sweep(
         _log_summary(client, result, grid, seeds)
         client.set_terminated(sweep_id, FAILED if result.failed else FINISHED)
     except KeyboardInterrupt:
-        _end_running(sweep_id, KILLED, "interrupted")
+        _end_running(sweep_id, KILLED, stopping.name())
         client.set_terminated(sweep_id, KILLED)
         raise
     except BaseException as error:

@@ -12,6 +12,7 @@ from tensordict import TensorDict
 
 from lever_flow.agent import exploration
 from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.loss import action_l2
 from lever_flow.agent.normalizer import Normalizer
 from lever_flow.agent.train import Agent, evaluate, make_agent, train
 
@@ -117,6 +118,10 @@ def test_loss_clips_the_target_and_penalises_large_actions(algorithm):
     without, _ = actor_loss(_batch(agent))
     actions = agent.actor(_batch(agent)["observation"], _batch(agent)["desired_goal"])
     assert (with_penalty - without).item() == pytest.approx(actions.square().mean().item(), rel=1e-4)
+    agent.loss.action_l2 = action_l2(dataclasses.replace(agent.config, gripper_action_l2=0.0), 2)
+    joints_only, _ = actor_loss(_batch(agent))  # the gripper command's sign is all that acts
+    penalty = actions[:, :1].square().sum(-1).mean().item() / 2  # the point env: x, and 'gripper' y
+    assert (joints_only - without).item() == pytest.approx(penalty, rel=1e-4)
 
 
 def test_the_ddpg_losses_equal_torchrls_plus_the_penalty_and_move_the_right_networks():

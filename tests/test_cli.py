@@ -117,7 +117,15 @@ def test_a_checkpoint_path_that_cannot_be_written_is_refused_before_training(tmp
     assert "epoch" not in result.stdout and "Traceback" not in result.stderr
 
 
-def test_ctrl_c_in_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish(tmp_path):
+STOPS = [  # what stops a command: Ctrl-C, `timeout`/systemd/`docker stop`, a closed terminal; exit code
+    (signal.SIGINT, 130, "interrupted"),
+    (signal.SIGTERM, 143, "stopped by SIGTERM"),
+    (signal.SIGHUP, 129, "stopped by SIGHUP"),
+]
+
+
+@pytest.mark.parametrize(("stop", "code", "said"), STOPS, ids=["ctrl-c", "sigterm", "sighup"])
+def test_a_stopped_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish(tmp_path, stop, code, said):
     from lever_flow.agent.train import Agent
 
     path = tmp_path / "agent.pt"
@@ -131,10 +139,10 @@ def test_ctrl_c_in_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish
     deadline = time.monotonic() + 120
     while not path.exists() and time.monotonic() < deadline and train.poll() is None:
         time.sleep(0.2)
-    train.send_signal(signal.SIGINT)  # in the second epoch
+    train.send_signal(stop)  # in the second epoch
     out, err = train.communicate(timeout=60)
-    assert train.returncode == 130 and "Traceback" not in err, err
-    assert f"interrupted: {path} holds epoch 1 of 3; `lever-flow train --resume --checkpoint {path}`" in err
+    assert train.returncode == code and "Traceback" not in err, err
+    assert f"{said}: {path} holds epoch 1 of 3; `lever-flow train --resume --checkpoint {path}`" in err
     assert Agent.load(path).epoch == 1
 
 
@@ -296,10 +304,13 @@ TWO_TRAINS = (
 )
 
 
-def test_ctrl_c_in_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path):
+@pytest.mark.parametrize(("stop", "code", "said"), STOPS, ids=["ctrl-c", "sigterm", "sighup"])
+def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path, stop, code, said):
     from mlflow.tracking import MlflowClient
 
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    scratch = tmp_path / "tmp"  # the run's temporary folders (checkpoints, downloads) go here
+    scratch.mkdir()
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")} | {"TMPDIR": str(scratch)}
     workflow_file = tiny(tmp_path, TWO_TRAINS)
     workflow = subprocess.Popen(
         [str(BIN / "lever-flow"), "run", workflow_file, "-S", "pretrain.agent.seed=2"],
@@ -313,9 +324,10 @@ def test_ctrl_c_in_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path)
     for line in workflow.stdout:  # pretrain done, finetune started
         if line.startswith("finetune: running"):
             break
-    workflow.send_signal(signal.SIGINT)
+    workflow.send_signal(stop)
     out, err = workflow.communicate(timeout=60)
-    assert workflow.returncode == 130 and "Traceback" not in err, err
+    assert workflow.returncode == code and "Traceback" not in err, err
+    assert [str(p.relative_to(scratch)) for p in scratch.rglob("*")] == []
     c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     (parent,) = c.search_runs(["1"], "tags.`lever_flow.workflow` = 'tiny'")
     run_id = parent.info.run_id
@@ -326,7 +338,7 @@ def test_ctrl_c_in_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path)
     assert (parent.info.status, stages) == ("KILLED", {"pretrain": "FINISHED", "finetune": "KILLED"})
     resume = f"lever-flow run {workflow_file} -S pretrain.agent.seed=2 --resume {run_id}"
     assert err.strip().splitlines()[-1] == (  # after MLflow's and training's progress
-        f"interrupted: workflow run {run_id} (stage finetune, marked KILLED); `{resume}` keeps its finished "
+        f"{said}: workflow run {run_id} (stage finetune, marked KILLED); `{resume}` keeps its finished "
         "stages and runs the rest"
     )
     resumed = run_in(tmp_path, *resume.split()[1:])  # what it says it does

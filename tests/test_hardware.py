@@ -408,3 +408,40 @@ def test_a_lost_status_packet_is_asked_again_not_taken_for_a_silent_servo(monkey
     monkeypatch.setattr(emulated_bus._packets, "readRx", loses_the_first_answer)
     positions, _ = emulated_bus.read_state()
     assert lost == [emulated_bus.ids[0]] and np.all(np.isfinite(positions))
+
+
+ORPHAN_SCRIPT = textwrap.dedent(
+    """
+    import time
+    from envs.emulator.process import EmulatorProcess
+    from envs.hardware.robot import HardwareConfig
+
+    emulator = EmulatorProcess(HardwareConfig())
+    print(emulator.process.pid, flush=True)
+    time.sleep(600)
+    """
+)
+
+
+def serving(pid: int) -> bool:
+    """Whether process ``pid`` still runs (an exited one may linger as a zombie until it is reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_the_emulator_exits_when_the_process_that_started_it_is_killed():
+    # kill -9 cannot be caught: the deploy's cleanup never runs, so the emulator must notice by itself
+    parent = subprocess.Popen([sys.executable, "-c", ORPHAN_SCRIPT], stdout=subprocess.PIPE, text=True)
+    emulator_pid = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        if not serving(emulator_pid):
+            return
+        time.sleep(0.1)
+    os.kill(emulator_pid, signal.SIGKILL)
+    pytest.fail(f"emulator {emulator_pid} still serving 10 s after its parent was killed")

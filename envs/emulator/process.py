@@ -18,12 +18,13 @@ class EmulatorProcess:
     """Start ``lever-flow emulate``; ``config`` is the hardware config with the emulator's ports in it.
 
     The child runs in its own session, so a Ctrl-C meant for the deploy reaches the deploy alone, which
-    then turns the torque off on a bus that is still there; ``stop()`` ends the child.
+    then turns the torque off on a bus that is still there; ``stop()`` ends the child, and so does the
+    end of this process, however it ends (``--exit-with-parent``).
     """
 
     def __init__(self, config: HardwareConfig, faults: tuple[str, ...] = (), late: float = 0.0) -> None:
         command = [sys.executable, "-m", "cli", "emulate", "--adc-zero", str(config.adc_zero)]
-        command += ["--rad-per-count", repr(config.rad_per_count), "--late", repr(late)]
+        command += ["--rad-per-count", repr(config.rad_per_count), "--late", repr(late), "--exit-with-parent"]
         for fault in faults:
             command += ["--fault", fault]
         self.process = subprocess.Popen(

@@ -29,6 +29,7 @@ from envs.mujoco_sim import MuJoCoSim
 from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN, HOME
 
 FAULT_KINDS = ("lever-silent", "lever-rail", "servo-error", "servo-silent")
+PARENT_CHECK_PERIOD = 0.2  # s between checks that the parent still lives (exit_with_parent)
 OVERHEATING = 1 << 2  # the hardware error an injected servo fault reports
 _FAULT = re.compile(r"^(?P<kind>[a-z-]+)(?::(?P<id>\d+))?(?:@(?P<after>\d+(?:\.\d*)?))?$")
 
@@ -81,9 +82,12 @@ class Emulator:
         faults: tuple[Fault, ...] = (),
         log=print,
         late: float = 0.0,
+        exit_with_parent: bool = False,
     ) -> None:
         config = config or HardwareConfig()
         self.config, self.faults, self.log = config, list(faults), log
+        # the deploy that started it: when it dies (kill -9), its emulator must not serve on as an orphan
+        self.parent = os.getppid() if exit_with_parent else None
         if not 0 <= late < 60:  # also refuses nan
             raise ValueError(f"late={late} must be at least 0 and under 60 s")
         self.late = late  # s it answers nothing after opening its ports, as an emulator on a busy machine
@@ -199,7 +203,7 @@ class Emulator:
         dt = self.sim.model.opt.timestep
         start = time.monotonic()
         simulated = 0.0
-        next_line = start
+        next_line = next_parent_check = start
         while self._running:
             now = time.monotonic()
             wait = max(0.0, min(next_line, start + simulated + dt) - now)
@@ -226,6 +230,11 @@ class Emulator:
                 next_line = max(next_line + LINE_PERIOD, now - LINE_PERIOD)
             if self.faults:
                 self._apply_faults(None if self._torque_since is None else now - self._torque_since)
+            if self.parent is not None and now >= next_parent_check:
+                next_parent_check = now + PARENT_CHECK_PERIOD
+                if os.getppid() != self.parent:  # re-parented: the process that started it is gone
+                    self.log(f"parent {self.parent} is gone: stopping")
+                    return
 
     def stop(self) -> None:
         self._running = False

@@ -44,6 +44,9 @@ class AgentConfig:
     lr_critic: float = 1e-3
     gamma: float = 0.98  # discount; targets are clipped to [-1/(1-gamma), 0]
     action_l2: float = 1.0  # weight of the actor's mean squared action penalty
+    # ...on the gripper command (the paper's lambda is on all four): only its sign matters (>= 0 opens), and
+    # the penalty holds it near 0, where a small change of state flips open and close
+    gripper_action_l2: float = 1.0
     noise_eps: float = 0.2  # std of Gaussian exploration noise on the actor's action
     random_eps: float = 0.18  # probability of a uniformly random action instead
     replay_k: StrictInt = 4  # HER "future" relabelling: k relabelled per real goal, ratio k/(k+1) = 0.8
@@ -83,6 +86,9 @@ class AgentConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        for name in ("action_l2", "gripper_action_l2"):
+            if not (getattr(self, name) >= 0.0 and math.isfinite(getattr(self, name))):
+                raise ValueError(f"{name}={getattr(self, name)} must be finite and not negative")
         if self.seed < 0:  # numpy and gymnasium take seeds in [0, 2**32)
             raise ValueError(f"seed={self.seed} must not be negative")
         if not 0.0 <= self.upstream_replay_share < 1.0:

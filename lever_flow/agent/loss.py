@@ -36,6 +36,12 @@ def q_filtered_cloning(
     return loss, {"bc_loss": loss.detach(), "bc_filter_rate": passed.sum() / rows}
 
 
+def action_l2(config: AgentConfig, action_size: int) -> torch.Tensor:
+    """Per action dimension, the weight of the actor's squared action: ``gripper_action_l2`` on the last (the
+    gripper's command, in the lever task as in Fetch's), ``action_l2`` on the others."""
+    return torch.tensor([config.action_l2] * (action_size - 1) + [config.gripper_action_l2])
+
+
 class ClippedTD0Estimator(TD0Estimator):
     """r + gamma Q'(s', a'), clipped to ``target_clip``: returns of a -1/0 reward lie in [-1/(1-gamma), 0]."""
 
@@ -68,7 +74,8 @@ def _holding(network: TensorDictModule, params: TensorDictBase) -> TensorDictMod
 
 
 class HERDDPGLoss(DDPGLoss):
-    """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s'))))^2; actor: -Q(s, pi(s)) + action_l2 mean(pi(s)^2),
+    """Critic: (Q(s, a) - clip(r + gamma Q'(s', pi'(s'))))^2; actor: -Q(s, pi(s)) + mean(l2 pi(s)^2), l2 per
+    action dimension (``action_l2``),
     plus ``bc_weight`` times the Q-filtered cloning (``q_filtered_cloning``) on a batch with demonstration
     rows. Target actor and critic are both delayed (Polyak-averaged by ``SoftUpdate``).
 
@@ -84,7 +91,7 @@ class HERDDPGLoss(DDPGLoss):
     def __init__(self, actor: TensorDictModule, critic: TensorDictModule, config: AgentConfig):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
         _clipped_estimator(self, self.actor_critic, config)
-        self.action_l2 = config.action_l2
+        self.action_l2 = action_l2(config, actor.module.action_size)
         self.bc_weight = config.demonstrations.bc_weight
         # held in a tuple so that they are not registered: their parameters are the loss's target buffers.
         # TorchRL warns when target parameters are read before a ``SoftUpdate`` is made for this loss; the
@@ -132,7 +139,7 @@ class HERDDPGLoss(DDPGLoss):
             q = critic(observation, goal, action).squeeze(-1)
         finally:
             critic.requires_grad_(True)
-        loss = -q.mean() + self.action_l2 * action.square().mean()
+        loss = -q.mean() + (self.action_l2 * action.square()).mean()
         if demonstration_value is None:
             return loss, {}
         cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q.detach())
@@ -170,7 +177,7 @@ class HERTD3Loss(TD3Loss):
             loss_function="l2",
         )
         _clipped_estimator(self, None, config)
-        self.action_l2 = config.action_l2
+        self.action_l2 = action_l2(config, actor.module.action_size)
         self.bc_weight = config.demonstrations.bc_weight
 
     def actor_loss(
@@ -186,7 +193,7 @@ class HERTD3Loss(TD3Loss):
         )
         q = self._vmap_qvalue_network00(critic_input, self._cached_detach_qvalue_network_params)
         q_first = q.get(self.tensor_keys.state_action_value)[0].squeeze(-1)  # TD3: the first critic
-        loss = -q_first.mean() + self.action_l2 * action.square().mean()
+        loss = -q_first.mean() + (self.action_l2 * action.square()).mean()
         if demonstration_value is None:
             return loss, {}
         cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q_first.detach())

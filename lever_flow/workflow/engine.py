@@ -13,7 +13,7 @@ import mlflow
 import yaml
 from mlflow.entities import RunStatus
 
-from lever_flow import tracking
+from lever_flow import stopping, tracking
 from lever_flow.workflow.kinds import KINDS, StageRunner, Upstream
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError
 
@@ -244,7 +244,7 @@ def run_workflow(
             current = None
         mlflow.end_run()
     except KeyboardInterrupt:
-        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, "interrupted")
+        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, stopping.name())
         _end_all(RunStatus.to_string(RunStatus.KILLED))
         raise Interrupted(parent.info.run_id, current) from None
     except BaseException as error:

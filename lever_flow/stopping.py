@@ -1,0 +1,39 @@
+"""SIGTERM and SIGHUP stop a command as Ctrl-C does: ``timeout``, systemd and ``docker stop`` send SIGTERM, a
+closed terminal or SSH session SIGHUP. Each raises ``KeyboardInterrupt`` in the main thread, so every path
+that Ctrl-C takes (torque off, runs marked KILLED, the resume line, temporary folders removed) runs for them
+too, and the command exits with the shell's code for the signal (128 + its number: 130, 143, 129)."""
+
+from __future__ import annotations
+
+import signal
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_received = signal.SIGINT  # what a KeyboardInterrupt stands for when no handler saw a signal
+
+
+def stop_like_ctrl_c() -> None:
+    """Install the handlers (in the main thread, before the command runs). A signal the command was started
+    ignoring stays ignored: ``nohup`` ignores SIGHUP, a shell's background job SIGINT, on purpose."""
+    for number in STOP_SIGNALS:
+        if signal.getsignal(number) is not signal.SIG_IGN:
+            signal.signal(number, _stop)
+
+
+def _stop(number: int, frame) -> None:
+    global _received
+    _received = signal.Signals(number)
+    # the cleanup the interrupt starts (turning the torque off, ending runs) must not be cut short by a
+    # second SIGTERM or SIGHUP, as systemd and terminals send them; a second Ctrl-C still interrupts it
+    for other in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(other, signal.SIG_IGN)
+    raise KeyboardInterrupt(f"stopped by {_received.name}")
+
+
+def exit_code() -> int:
+    """The exit code of a command stopped by the last stop signal (130 for Ctrl-C)."""
+    return 128 + _received
+
+
+def name() -> str:
+    """How the command was stopped, for its last line: "interrupted" for Ctrl-C, else the signal."""
+    return "interrupted" if _received == signal.SIGINT else f"stopped by {_received.name}"
