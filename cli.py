@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shlex
+import subprocess
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -419,11 +420,42 @@ def ui(
             _fail(f"--port {port}: cannot serve on 127.0.0.1:{port} ({error.strerror}); pick another port")
     mlflow = os.path.join(os.path.dirname(sys.executable), "mlflow")
     typer.echo(f"MLflow UI for {uri} on http://127.0.0.1:{port}")
-    os.execv(
-        mlflow,
+    # in a process group of its own, which is ended whole however this command ends: the server's workers
+    # would otherwise outlive a SIGTERM or SIGHUP
+    server = subprocess.Popen(
         [mlflow, "ui", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port)]
         + ["--workers", str(workers)],
+        start_new_session=True,
     )
+    try:
+        code = server.wait()
+    except KeyboardInterrupt:
+        code = stopping.exit_code()
+    finally:
+        stop_group(server)
+    raise typer.Exit(code)
+
+
+def stop_group(process: subprocess.Popen, timeout: float = 10.0) -> None:
+    """End ``process`` and its whole process group: SIGTERM, then SIGKILL what is left after ``timeout`` s."""
+    import contextlib
+    import os
+    import signal
+    import time
+
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(process.pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        process.poll()  # reaps the leader: then only the living keep its group
+        try:
+            os.killpg(process.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
 
 
 @app.command()
@@ -613,7 +645,8 @@ def runs(
 def console_script() -> None:
     """``lever-flow``."""
     stopping.stop_like_ctrl_c()
-    app()
+    with stopping.scratch_directory():
+        app()
 
 
 if __name__ == "__main__":

@@ -1,11 +1,15 @@
-"""SIGTERM and SIGHUP stop a command as Ctrl-C does: ``timeout``, systemd and ``docker stop`` send SIGTERM, a
-closed terminal or SSH session SIGHUP. Each raises ``KeyboardInterrupt`` in the main thread, so every path
-that Ctrl-C takes (torque off, runs marked KILLED, the resume line, temporary folders removed) runs for them
-too, and the command exits with the shell's code for the signal (128 + its number: 130, 143, 129)."""
+"""How a command stops. SIGTERM and SIGHUP stop it as Ctrl-C does: ``timeout``, systemd and ``docker stop``
+send SIGTERM, a closed terminal or SSH session SIGHUP. Each raises ``KeyboardInterrupt`` in the main thread,
+so every path that Ctrl-C takes (torque off, runs marked KILLED, the resume line) runs for them too, and the
+command exits with the shell's code for the signal (128 + its number: 130, 143, 129). Its temporary folders
+are removed however it ends."""
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import signal
+import tempfile
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _received = signal.SIGINT  # what a KeyboardInterrupt stands for when no handler saw a signal
@@ -37,3 +41,16 @@ def exit_code() -> int:
 def name() -> str:
     """How the command was stopped, for its last line: "interrupted" for Ctrl-C, else the signal."""
     return "interrupted" if _received == signal.SIGINT else f"stopped by {_received.name}"
+
+
+@contextlib.contextmanager
+def scratch_directory():
+    """Every temporary folder the command makes (its own and its libraries'), in one folder removed however
+    the command ends: a stop signal can land between a folder's creation and the code that would remove it."""
+    scratch = tempfile.mkdtemp(prefix="lever-flow-")
+    tempfile.tempdir = scratch  # this process only: children keep $TMPDIR (Ray's socket paths are short)
+    try:
+        yield scratch
+    finally:
+        tempfile.tempdir = None
+        shutil.rmtree(scratch, ignore_errors=True)

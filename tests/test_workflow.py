@@ -1,6 +1,7 @@
 """Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -714,7 +715,23 @@ def test_runs_says_there_are_none_in_a_store_with_only_another_tools_runs(tmp_pa
     assert result.returncode == 0 and result.stdout.strip() == "no workflow runs yet", result.stdout
 
 
-def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
+def processes() -> list[tuple[int, int, int]]:
+    """(pid, parent pid, process group) of every process that is not a zombie."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if fields[0] != "Z":
+            found.append((int(proc.name), int(fields[1]), int(fields[2])))
+    return found
+
+
+@pytest.mark.parametrize(("stop", "code"), [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_ui_serves_the_mlflow_ui_on_the_current_store_and_leaves_no_worker_when_stopped(tmp_path, stop, code):
     from servers import free_port, wait_until_healthy
 
     port = free_port()
@@ -728,7 +745,11 @@ def test_ui_serves_the_mlflow_ui_on_the_current_store(tmp_path):
     )
     try:
         wait_until_healthy(f"http://127.0.0.1:{port}", server, timeout=60)
+        (group,) = [pid for pid, parent, _ in processes() if parent == server.pid]  # MLflow's server
+        assert len([pid for pid, _, g in processes() if g == group]) >= 2  # ...and its workers
     finally:
-        server.terminate()
-        server.wait(timeout=30)
+        server.send_signal(stop)
+        server.communicate(timeout=30)
+    assert server.returncode == code
     assert (tmp_path / "mlflow.db").exists()
+    assert [pid for pid, _, g in processes() if g == group] == []
