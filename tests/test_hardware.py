@@ -445,3 +445,26 @@ def test_the_emulator_exits_when_the_process_that_started_it_is_killed():
         time.sleep(0.1)
     os.kill(emulator_pid, signal.SIGKILL)
     pytest.fail(f"emulator {emulator_pid} still serving 10 s after its parent was killed")
+
+
+def test_a_servo_port_that_vanishes_mid_episode_is_one_line_and_the_cleanup_finishes():
+    # the U2D2 unplugged: its port answers EIO to every read and write (the emulator's pseudo-terminal
+    # closed behaves so)
+    emulator = EmulatorProcess(CONFIG)
+    env = hardware_env(emulator.config, TASK, emulated=True)
+    try:
+        env.reset(options=FACING)
+        emulator.process.kill()
+        emulator.process.wait()
+        with pytest.raises(HardwareError, match=r"^servo bus on /dev/\S+ failed during sync (read|write)"):
+            for _ in range(3):
+                env.step(np.zeros(4))
+        torque_off = (
+            r"^torque may still be on, switch the arm's power off: servo bus on /dev/\S+ failed during torque "
+            r"off of servo 11 \(joint1\): .*; servos 11, 12, 13, 14, 15 not reached$"
+        )
+        with pytest.raises(HardwareError, match=torque_off):
+            env.close()
+        assert env.sim.robot.bus is None and env.sim.robot.sensor is None  # both ports closed all the same
+    finally:
+        emulator.stop()

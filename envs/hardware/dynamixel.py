@@ -6,7 +6,9 @@ positions, torque on and off; every failure is a ``HardwareError`` naming the po
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
+import termios
 import time
 
 import dynamixel_sdk as sdk
@@ -23,6 +25,10 @@ STATUS_ATTEMPTS = 3
 # At connect nothing is moving, so a servo gets longer to answer its ping: a bus (or an emulator on a busy
 # machine) that is late by up to this many seconds still connects.
 PING_TIMEOUT = 2.0
+
+
+# what pyserial raises from a port that has vanished under it (an unplugged U2D2: EIO)
+PORT_FAILURES = (OSError, serial.SerialException, termios.error)
 
 
 class DynamixelBus:
@@ -45,6 +51,17 @@ class DynamixelBus:
             ) from None
         self._goal = sdk.GroupSyncWrite(self._port, self._packets, xm430.ADDR_GOAL_POSITION, 4)
 
+    @contextlib.contextmanager
+    def _port_failures(self, doing: str):
+        """The port itself failing (not a servo) while ``doing``: one HardwareError naming the port."""
+        try:
+            yield
+        except PORT_FAILURES as error:
+            reason = getattr(error, "strerror", None) or (error.args[-1] if error.args else error)
+            raise PortFailure(
+                f"servo bus on {self.port} failed during {doing}: {reason} (is the U2D2 still plugged in?)"
+            ) from None
+
     def _servo(self, servo_id: int) -> str:
         return f"servo {servo_id} ({self.names[servo_id]}) on {self.port}"
 
@@ -63,7 +80,10 @@ class DynamixelBus:
             )
 
     def hardware_error(self, servo_id: int) -> str:
-        status, result, _ = self._packets.read1ByteTxRx(self._port, servo_id, xm430.ADDR_HARDWARE_ERROR)
+        try:
+            status, result, _ = self._packets.read1ByteTxRx(self._port, servo_id, xm430.ADDR_HARDWARE_ERROR)
+        except PORT_FAILURES:
+            return "unreadable"
         return xm430.describe_hardware_error(status) if result == sdk.COMM_SUCCESS else "unreadable"
 
     def ping_all(self, timeout: float = PING_TIMEOUT) -> None:
@@ -71,14 +91,15 @@ class DynamixelBus:
         for servo_id in self.ids:
             deadline = time.monotonic() + timeout
             asked = 0
-            while True:
-                model, result, error = self._packets.ping(self._port, servo_id)
-                asked += 1
-                if result == sdk.COMM_SUCCESS or time.monotonic() > deadline:
-                    break
-                self._port.clearPort()  # drop a late answer before asking again
-            if asked > 1:  # a late bus answers the pings it missed after the one taken: drop those too
-                self._drain()
+            with self._port_failures("ping"):
+                while True:
+                    model, result, error = self._packets.ping(self._port, servo_id)
+                    asked += 1
+                    if result == sdk.COMM_SUCCESS or time.monotonic() > deadline:
+                        break
+                    self._port.clearPort()  # drop a late answer before asking again
+                if asked > 1:  # a late bus answers the pings it missed after the one taken: drop those too
+                    self._drain()
             self._check(servo_id, result, error, "ping")
             if model != xm430.MODEL_NUMBER:
                 raise HardwareError(
@@ -95,11 +116,12 @@ class DynamixelBus:
 
     def write1(self, servo_id: int, address: int, value: int, doing: str) -> None:
         """Write one byte; a lost status packet is asked again (the same write twice is the same write)."""
-        for _ in range(STATUS_ATTEMPTS):
-            result, error = self._packets.write1ByteTxRx(self._port, servo_id, address, value)
-            if result == sdk.COMM_SUCCESS:
-                break
-            self._drain()  # the late answer, if it comes, is not the next write's
+        with self._port_failures(f"{doing} of servo {servo_id} ({self.names[servo_id]})"):
+            for _ in range(STATUS_ATTEMPTS):
+                result, error = self._packets.write1ByteTxRx(self._port, servo_id, address, value)
+                if result == sdk.COMM_SUCCESS:
+                    break
+                self._drain()  # the late answer, if it comes, is not the next write's
         self._check(servo_id, result, error, doing)
 
     def set_torque(self, on: bool) -> None:
@@ -114,6 +136,10 @@ class DynamixelBus:
         for servo_id in self.ids:
             try:
                 self.write1(servo_id, xm430.ADDR_TORQUE_ENABLE, 0, "torque off")
+            except PortFailure as error:  # no servo after this one can be reached either
+                rest = self.ids[self.ids.index(servo_id) :]
+                problems.append(f"{error}; servos {', '.join(map(str, rest))} not reached")
+                break
             except HardwareError as error:
                 problems.append(str(error))
         return problems
@@ -123,11 +149,13 @@ class DynamixelBus:
         status packet is lost; a servo's error byte is never retried away)."""
         for attempt in range(STATUS_ATTEMPTS):
             try:
-                return self._sync_read()
+                with self._port_failures("sync read"):
+                    return self._sync_read()
             except _LostStatus as lost:
                 if attempt == STATUS_ATTEMPTS - 1:
                     raise HardwareError(str(lost)) from None
-                self._port.clearPort()  # drop what is left of the late answers before asking again
+                with self._port_failures("sync read"):
+                    self._port.clearPort()  # drop what is left of the late answers before asking again
         raise AssertionError("unreachable")
 
     def _sync_read(self) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +186,8 @@ class DynamixelBus:
             self._goal.addParam(
                 servo_id, list((xm430.rad_to_raw(float(angle)) % (1 << 32)).to_bytes(4, "little"))
             )
-        result = self._goal.txPacket()
+        with self._port_failures("sync write of goal positions"):
+            result = self._goal.txPacket()
         if result != sdk.COMM_SUCCESS:
             raise HardwareError(
                 f"servo bus on {self.port}: sync write failed: {self._packets.getTxRxResult(result)}"
@@ -166,7 +195,12 @@ class DynamixelBus:
 
     def close(self) -> None:
         if self._port.is_open:
-            self._port.closePort()
+            with contextlib.suppress(*PORT_FAILURES):  # a vanished port is closed all the same
+                self._port.closePort()
+
+
+class PortFailure(HardwareError):
+    """The bus's port itself failed: no servo on it can be reached."""
 
 
 class _LostStatus(Exception):

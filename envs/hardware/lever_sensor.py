@@ -123,4 +123,7 @@ class LeverSensor:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)  # its reads time out within 0.05 s
-        self._serial.close()
+        try:
+            self._serial.close()
+        except (serial.SerialException, OSError):
+            pass  # a vanished port is closed all the same

@@ -173,15 +173,18 @@ class Robot:
                 pass
 
     def disconnect(self) -> list[str]:
-        """Torque off, both ports closed; safe to call twice. Returns what could not be done."""
+        """Torque off, both ports closed; safe to call twice, and it always finishes. Returns what could not
+        be done (each a line naming the servo)."""
         problems = []
-        if self.bus is not None:
-            problems = self.bus.torque_off_best_effort()
-            self.bus.close()
+        try:
+            if self.bus is not None:
+                problems = self.bus.torque_off_best_effort()
+                self.bus.close()
+        finally:
             self.bus = None
-        if self.sensor is not None:
-            self.sensor.close()
-            self.sensor = None
+            if self.sensor is not None:
+                self.sensor.close()
+                self.sensor = None
         return problems
 
     def __enter__(self) -> Robot:

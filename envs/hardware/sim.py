@@ -23,6 +23,7 @@ POSE_TOLERANCE = 0.03  # rad: the start pose is reached when every arm joint is 
 POSE_TIMEOUT = 20.0  # s to reach a start pose before giving up
 GRIPPER_SETTLE = 0.3  # s for the gripper after the arm is in place
 EMULATED_PLACEMENT_TIMEOUT = 2.0  # s: the emulator places its lever at once
+TORQUE_OFF_FAILED = "torque may still be on, switch the arm's power off: "
 
 
 class HardwareSim:
@@ -131,7 +132,11 @@ class HardwareSim:
         raise RuntimeError("the real arm has no camera to render from; review its episodes in Rerun")
 
     def close(self) -> None:
-        self.robot.disconnect()
+        """Torque off and both ports closed; a HardwareError naming every servo whose torque-off failed (the
+        arm may still hold its pose: switch its power off)."""
+        problems = self.robot.disconnect()
+        if problems:
+            raise HardwareError(TORQUE_OFF_FAILED + "; ".join(problems))
 
 
 def sim_state(state: RobotState) -> SimState:

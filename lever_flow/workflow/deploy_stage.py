@@ -49,8 +49,11 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
     except BaseException as error:
         if records:  # a fault or Ctrl-C part-way: the episodes the arm finished stay reviewable
             review.log_episodes(records, review.DEPLOY_EPISODES_DIR)
-        if isinstance(error, (HardwareError, NonFiniteAction)):  # the arm is already torqued off
-            raise WorkflowError(f"deploy: {error}") from None
+        if isinstance(error, (HardwareError, NonFiniteAction)):
+            # a failed torque-off is raised on the way out of the fault that led there: say both
+            cause = None if error.__suppress_context__ else error.__context__
+            also = f"{cause}; then " if isinstance(cause, (HardwareError, NonFiniteAction)) else ""
+            raise WorkflowError(f"deploy: {also}{error}") from None
         raise
     finally:
         if emulator is not None:
