@@ -599,12 +599,14 @@ def runs(
 
     import mlflow
 
-    from lever_flow import tracking
+    from lever_flow import owners, tracking
     from lever_flow.sweep import SEED_TAG, SWEEP_RUN_TAG, VARIANT_TAG
-    from lever_flow.workflow.engine import ERROR_TAG, stage_results
+    from lever_flow.tracking import ERROR_TAG
+    from lever_flow.workflow.engine import stage_results
 
     tracking.configure(tracking_uri, existing=True)
     experiments = [e.experiment_id for e in mlflow.search_experiments()]
+    owners.end_orphans(experiments)  # runs whose process was killed (kill -9) are not shown RUNNING
     parents = (
         mlflow.search_runs(
             experiments,

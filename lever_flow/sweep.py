@@ -18,8 +18,9 @@ import mlflow
 import numpy as np
 from mlflow.entities import RunStatus
 
-from lever_flow import stopping, tracking
-from lever_flow.workflow.engine import ERROR_TAG, content_hash, error_line, run_workflow, stage_results
+from lever_flow import owners, stopping, tracking
+from lever_flow.tracking import ERROR_TAG
+from lever_flow.workflow.engine import content_hash, error_line, run_workflow, stage_results
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError, load_workflow
 
 EXECUTORS = ("local", "ray")
@@ -382,6 +383,7 @@ def _sweep(
             tracking.tag("file"): str(file),
             "mlflow.source.git.commit": code,
             "mlflow.source.name": "lever-flow sweep",
+            **owners.owner_tags(),
         },
     )
     sweep_id = sweep.info.run_id

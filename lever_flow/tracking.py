@@ -52,6 +52,9 @@ def tag(name: str) -> str:
     return TAG_PREFIX + name
 
 
+ERROR_TAG = tag("error")  # why a run failed or was killed, in one line
+
+
 class TrackingError(Exception):
     """The tracking store cannot be used: nothing answers at its URI."""
 

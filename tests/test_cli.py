@@ -347,6 +347,67 @@ def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path,
     assert c.get_run(run_id).info.status == "FINISHED"
 
 
+def start_two_trains(tmp_path: Path) -> tuple[subprocess.Popen, str, str]:
+    """``lever-flow run`` of TWO_TRAINS in the background, once its finetune stage runs: the process, the
+    workflow file and the workflow run's id."""
+    from mlflow.tracking import MlflowClient
+
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    workflow_file = tiny(tmp_path, TWO_TRAINS)
+    workflow = subprocess.Popen(
+        [str(BIN / "lever-flow"), "run", workflow_file],
+        cwd=tmp_path,
+        env=clean,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    for line in workflow.stdout:
+        if line.startswith("finetune: running"):
+            break
+    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    (parent,) = c.search_runs(["1"], "tags.`lever_flow.workflow` = 'tiny'")
+    return workflow, workflow_file, parent.info.run_id
+
+
+def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    workflow, workflow_file, run_id = start_two_trains(tmp_path)
+    workflow.kill()  # kill -9: nothing in the process can mark its runs
+    workflow.wait()
+    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert c.get_run(run_id).info.status == "RUNNING"
+    listing = run_in(tmp_path, "runs")
+    assert listing.returncode == 0, listing.stderr
+    assert f"{run_id}  tiny  KILLED" in listing.stdout
+    assert (
+        f"its process ended without ending the run (killed, or the machine stopped) (pid {workflow.pid}"
+        in (listing.stdout)
+    )
+    stages = {
+        r.data.tags["lever_flow.stage"]: r.info.status
+        for r in c.search_runs(["1"], "tags.`lever_flow.stage` != ''")
+    }
+    assert stages == {"pretrain": "FINISHED", "finetune": "KILLED"}
+    resumed = run_in(tmp_path, "run", workflow_file, "--resume", run_id)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert resumed.stdout.startswith("pretrain: finished earlier in this workflow run")
+    assert c.get_run(run_id).info.status == "FINISHED"
+
+
+def test_resume_refuses_a_workflow_run_that_is_still_running(tmp_path):
+    workflow, workflow_file, run_id = start_two_trains(tmp_path)
+    try:
+        second = run_in(tmp_path, "run", workflow_file, "--resume", run_id)
+    finally:
+        workflow.kill()
+        workflow.wait()
+    lines = [line for line in second.stderr.splitlines() if line.strip()]
+    assert second.returncode == 2 and len(lines) == 1, second.stderr
+    assert f"workflow run {run_id} is still running (pid {workflow.pid} on host " in lines[0]
+
+
 def test_a_failed_run_names_the_workflow_run_and_how_to_resume_it(tmp_path):
     no_arm = ("-S", "deploy.emulate=false")  # and its serial port is not there
     workflow_file = tiny(tmp_path)

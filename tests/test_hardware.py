@@ -460,8 +460,8 @@ def test_a_servo_port_that_vanishes_mid_episode_is_one_line_and_the_cleanup_fini
             for _ in range(3):
                 env.step(np.zeros(4))
         torque_off = (
-            r"^torque may still be on, switch the arm's power off: servo bus on /dev/\S+ failed during torque "
-            r"off of servo 11 \(joint1\): .*; servos 11, 12, 13, 14, 15 not reached$"
+            r"^torque may still be on, switch the arm's power off: servo bus on /dev/\S+ failed during "
+            r"torque off of servo 11 \(joint1\): .*; servos 11, 12, 13, 14, 15 not reached$"
         )
         with pytest.raises(HardwareError, match=torque_off):
             env.close()

@@ -13,12 +13,12 @@ import mlflow
 import yaml
 from mlflow.entities import RunStatus
 
-from lever_flow import stopping, tracking
+from lever_flow import owners, stopping, tracking
+from lever_flow.tracking import ERROR_TAG
 from lever_flow.workflow.kinds import KINDS, StageRunner, Upstream
 from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError
 
 WORKFLOW_ARTEFACT = "workflow.yaml"  # the resolved workflow, logged on the workflow run
-ERROR_TAG = tracking.tag("error")  # why a workflow run failed, in one line
 
 
 class StageFailed(WorkflowError):
@@ -156,7 +156,7 @@ def run_workflow(
     tracking.configure(tracking_uri, existing=resume_run_id is not None)
     done: dict[str, str] = {}
     if resume_run_id is not None:
-        _workflow_run(resume_run_id, workflow.name)
+        _check_not_running(_workflow_run(resume_run_id, workflow.name))
         _check_unchanged(loaded, resume_run_id, only)
         done = finished_stages(resume_run_id)
         if only is not None:
@@ -181,6 +181,7 @@ def run_workflow(
     hashes: dict[str, str] = {}
     if resume_run_id is not None:
         parent = mlflow.start_run(run_id=resume_run_id)
+        mlflow.set_tags(owners.owner_tags())  # this process runs it now
     else:
         parent = mlflow.start_run(
             experiment_id=experiment_id,
@@ -190,6 +191,7 @@ def run_workflow(
                 tracking.tag("file"): str(loaded.path),
                 "mlflow.source.git.commit": code,
                 "mlflow.source.name": "lever-flow run",
+                **owners.owner_tags(),
                 **(tags or {}),
             },
         )
@@ -218,6 +220,7 @@ def run_workflow(
                 tracking.tag("kind"): stage.kind,
                 tracking.tag("config_hash"): hashes[name],
                 "mlflow.source.git.commit": code,
+                **owners.owner_tags(),
             }
             upstream = [Upstream(n, workflow.stages[n].kind, outcomes[n].run_id) for n in stage.needs]
             cached = None
@@ -254,6 +257,25 @@ def run_workflow(
             raise StageFailed(str(error), parent.info.run_id, current) from None
         raise
     return parent.info.run_id
+
+
+def _check_not_running(run) -> None:
+    """Refuse to resume a workflow run that its process still runs; one whose process died without ending
+    it (kill -9) is marked KILLED first, with its stage runs."""
+    if run.info.status != "RUNNING":
+        return
+    alive = owners.owner_alive(run)
+    if alive is None:
+        raise WorkflowError(
+            f"workflow run {run.info.run_id} is RUNNING, by {owners.owner(run)}, which cannot be checked "
+            "from here: resume it there once it has stopped"
+        )
+    if alive:
+        raise WorkflowError(
+            f"workflow run {run.info.run_id} is still running ({owners.owner(run)}): stop it first, or "
+            "start a new run"
+        )
+    owners.end_orphans([run.info.experiment_id])
 
 
 def _check_unchanged(loaded: LoadedWorkflow, run_id: str, only: str | None) -> None:
