@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -73,7 +74,23 @@ def configure(tracking_uri: str | None = None, *, existing: bool = False) -> str
         check_server(uri)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # keep errors to one line
     mlflow.set_tracking_uri(uri)
+    if uri.startswith("sqlite:///"):
+        _open_sqlite_store(uri)
     return uri
+
+
+def _open_sqlite_store(uri: str) -> None:
+    """Open (and, the first time, create) a SQLite store while holding a lock on its folder: two processes
+    creating the same new store at once would both create its tables, and one fail ("table experiments
+    already exists"). MLflow keeps the opened store for the process."""
+    folder = Path(uri.removeprefix("sqlite:///")).resolve().parent
+    folder.mkdir(parents=True, exist_ok=True)
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX)
+        mlflow.MlflowClient(uri).search_experiments(max_results=1)
+    finally:
+        os.close(descriptor)  # and with it the lock
 
 
 def check_uri(uri: str, name: str = "tracking URI") -> None:
@@ -120,9 +137,17 @@ def check_server(uri: str, timeout: float = SERVER_TIMEOUT_S) -> None:
 
 
 def experiment_id(name: str) -> str:
-    """The experiment of a workflow, created on first use (MLflow's default artefact root: ./mlruns)."""
+    """The experiment of a workflow, created on first use (MLflow's default artefact root: ./mlruns); two
+    processes creating it at once both get it."""
     existing = mlflow.get_experiment_by_name(name)
-    return existing.experiment_id if existing is not None else mlflow.create_experiment(name)
+    if existing is not None:
+        return existing.experiment_id
+    try:
+        return mlflow.create_experiment(name)
+    except mlflow.exceptions.MlflowException as error:
+        if error.error_code != "RESOURCE_ALREADY_EXISTS":
+            raise
+        return mlflow.get_experiment_by_name(name).experiment_id  # another process created it meanwhile
 
 
 def flatten(values: Any, prefix: str = "") -> dict[str, str]:

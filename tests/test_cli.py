@@ -469,3 +469,31 @@ def test_view_keeps_recordings_in_a_cache_not_a_new_temporary_directory_each_tim
         (path,) = (Path(line) for line in result.stdout.splitlines())
         assert path.is_file() and path.is_relative_to(cache / "lever-flow" / "recordings"), path
     assert len(list(cache.rglob("*.rrd"))) == 1
+
+
+RACE = """\
+name: race
+stages:
+  demos:
+    kind: demonstrate
+    params: {demonstrations: {episodes: 1}, task: {horizon: 5}}
+"""
+
+
+def test_runs_started_at_once_in_a_new_folder_all_finish(tmp_path):
+    # each creates the store and the experiment if it is not there yet: at once, both exist for them all
+    (tmp_path / "race.yaml").write_text(RACE)
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    started = [
+        subprocess.Popen(
+            [str(BIN / "lever-flow"), "run", "race.yaml", "-S", f"demos.seed={seed}"],
+            cwd=tmp_path,
+            env=clean,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for seed in range(4)
+    ]
+    errors = [process.communicate(timeout=300)[1] for process in started]
+    assert [process.returncode for process in started] == [0] * 4, "\n".join(e[-1500:] for e in errors)
