@@ -349,7 +349,7 @@ def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path,
 
 def start_two_trains(tmp_path: Path) -> tuple[subprocess.Popen, str, str]:
     """``lever-flow run`` of TWO_TRAINS in the background, once its finetune stage runs: the process, the
-    workflow file and the workflow run's id."""
+    workflow file, the workflow run's id and the finetune stage's."""
     from mlflow.tracking import MlflowClient
 
     clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
@@ -363,20 +363,26 @@ def start_two_trains(tmp_path: Path) -> tuple[subprocess.Popen, str, str]:
         text=True,
     )
     for line in workflow.stdout:
-        if line.startswith("finetune: running"):
+        if line.startswith("finetune: running"):  # finetune: running (train, run <id>)
+            finetune = line.split("run ")[-1].rstrip(")\n")
             break
     c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     (parent,) = c.search_runs(["1"], "tags.`lever_flow.workflow` = 'tiny'")
-    return workflow, workflow_file, parent.info.run_id
+    return workflow, workflow_file, parent.info.run_id, finetune
 
 
 def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
     from mlflow.tracking import MlflowClient
 
-    workflow, workflow_file, run_id = start_two_trains(tmp_path)
+    workflow, workflow_file, run_id, finetune = start_two_trains(tmp_path)
+    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    deadline = time.monotonic() + 120
+    while not c.get_metric_history(finetune, "train/success_rate") and time.monotonic() < deadline:
+        time.sleep(0.2)  # until its first epoch has ended, with its checkpoint
+    time.sleep(0.5)
     workflow.kill()  # kill -9: nothing in the process can mark its runs
     workflow.wait()
-    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    epochs_done = len(c.get_metric_history(finetune, "train/success_rate"))
     assert c.get_run(run_id).info.status == "RUNNING"
     listing = run_in(tmp_path, "runs")
     assert listing.returncode == 0, listing.stderr
@@ -394,10 +400,16 @@ def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert resumed.stdout.startswith("pretrain: finished earlier in this workflow run")
     assert c.get_run(run_id).info.status == "FINISHED"
+    # the finetune stage went on from the last epoch the killed run saved, not from epoch 0
+    finished = "tags.`lever_flow.stage` = 'finetune' and attributes.status = 'FINISHED'"
+    (again,) = c.search_runs(["1"], finished)
+    assert again.data.tags["lever_flow.resumed_from"] == finetune
+    steps = [m.step for m in c.get_metric_history(again.info.run_id, "train/success_rate")]
+    assert steps[0] >= epochs_done and steps[-1] == 20, (steps, epochs_done)
 
 
 def test_resume_refuses_a_workflow_run_that_is_still_running(tmp_path):
-    workflow, workflow_file, run_id = start_two_trains(tmp_path)
+    workflow, workflow_file, run_id, _ = start_two_trains(tmp_path)
     try:
         second = run_in(tmp_path, "run", workflow_file, "--resume", run_id)
     finally:

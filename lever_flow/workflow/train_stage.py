@@ -48,6 +48,16 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             with contextlib.closing(make_env()) as env:
                 zero_shot = summary(run_episodes(env, agent.state_policy(), seeds))
             mlflow.log_metric(tracking.METRIC_ZERO_SHOT_SUCCESS, zero_shot["success_rate"], step=0)
+        attempt = interrupted_attempt()
+        if attempt is not None:  # this stage was stopped part-way before: on from its last epoch
+            Path(workdir, "attempt").mkdir()
+            agent = Agent.load(
+                mlflow.artifacts.download_artifacts(
+                    run_id=attempt, artifact_path=CHECKPOINT, dst_path=str(Path(workdir, "attempt"))
+                )
+            )
+            mlflow.set_tag(tracking.tag("resumed_from"), attempt)
+            print(f"resuming from epoch {agent.epoch} of run {attempt}", flush=True)
         demonstrations = None
         shown = upstream_of_kind(upstream, "demonstrate")
         if shown is not None:  # learn from the oracle's episodes too (the engine tags their run)
@@ -79,7 +89,10 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
                 },
                 step=metrics.epoch,
             )
-            agent.save(path)
+            # every epoch, with its replay, in the run: a stage stopped in any way (kill -9 too) goes on
+            # from here when its workflow run is resumed
+            agent.save(path, include_replay=True)
+            mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
 
         result = train(
             make_env,
@@ -104,6 +117,32 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
     test_summary = log_episodes(test, TEST_EPISODES_DIR)
     mlflow.log_metrics({tracking.TEST_PREFIX + k: v for k, v in test_summary.items()}, step=agent.epoch)
     return {tracking.METRIC_EVAL_SUCCESS: held_out["success_rate"]}
+
+
+def interrupted_attempt() -> str | None:
+    """The latest earlier run of the active stage run's stage, in the same workflow run and with the same
+    parameters and code (its cache hash), that stopped before it finished, with an epoch's checkpoint."""
+    own = mlflow.get_run(mlflow.active_run().info.run_id)
+    tags = own.data.tags
+    if "mlflow.parentRunId" not in tags:
+        return None
+    earlier = mlflow.search_runs(
+        [own.info.experiment_id],
+        filter_string=(
+            f"tags.`mlflow.parentRunId` = '{tags['mlflow.parentRunId']}' and "
+            f"tags.`{tracking.tag('stage')}` = '{tags[tracking.tag('stage')]}' and "
+            f"tags.`{tracking.tag('config_hash')}` = '{tags[tracking.tag('config_hash')]}' and "
+            "attributes.status != 'FINISHED' and attributes.status != 'RUNNING'"
+        ),
+        order_by=["attributes.start_time DESC"],
+        output_format="list",
+    )
+    client = mlflow.MlflowClient()
+    for run in earlier:
+        logged = {a.path for a in client.list_artifacts(run.info.run_id, Path(CHECKPOINT).parent.as_posix())}
+        if CHECKPOINT in logged:
+            return run.info.run_id
+    return None
 
 
 POLICY_SIGNATURE = ModelSignature(
