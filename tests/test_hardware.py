@@ -253,7 +253,13 @@ def test_the_watchdog_ends_the_episode_and_leaves_the_torque_off(fault, message,
             with pytest.raises(HardwareError, match=message):
                 run_episode(env, Still(), options=FACING)  # the reset takes ~0.6 s: this fails in the episode
         finally:
-            env.close()
+            silent = [i for i in xm430.SERVO_IDS if i not in answering]
+            if silent:  # a servo that does not answer cannot be told to turn its torque off: say so
+                refused = rf"^torque may still be on, switch the arm's power off: servo {silent[0]} \("
+                with pytest.raises(HardwareError, match=refused + r".* does not answer torque off"):
+                    env.close()
+            else:
+                env.close()
         assert env.sim.robot.bus is None and env.sim.robot.sensor is None  # both ports closed
         assert torque_states(emulator, answering) == dict.fromkeys(answering, 0)
         assert torque_went_on_and_off(emulator, answering)
@@ -468,3 +474,42 @@ def test_a_servo_port_that_vanishes_mid_episode_is_one_line_and_the_cleanup_fini
         assert env.sim.robot.bus is None and env.sim.robot.sensor is None  # both ports closed all the same
     finally:
         emulator.stop()
+
+
+def test_the_servos_stop_by_themselves_when_the_deploying_process_is_killed():
+    # kill -9: no cleanup runs, the torque stays on; the XM430's bus watchdog, set at connect, stops each
+    # servo after CONFIG.bus_watchdog s without an instruction and makes its goal read-only
+    with EmulatorProcess(CONFIG) as emulator:
+        c = emulator.config
+        deploy = subprocess.Popen(
+            [sys.executable, "-c", CTRL_C_SCRIPT, c.dynamixel_port, c.lever_port],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        assert deploy.stdout.readline().strip() == "running"
+        time.sleep(1.5)  # inside the episode
+        deploy.kill()
+        killed_at = time.monotonic()
+        deploy.wait()
+        while time.monotonic() - killed_at < 5 and sum("bus watchdog" in line for line in emulator.lines) < 5:
+            time.sleep(0.05)
+        stopped = [line for line in emulator.lines if line.startswith("bus watchdog")]
+        assert len(stopped) == 5, emulator.lines[-10:]
+        for line in stopped:  # "bus watchdog 11: stopped after 0.52 s without an instruction"
+            assert (
+                CONFIG.bus_watchdog
+                <= float(line.split("after ")[1].split(" s")[0])
+                < CONFIG.bus_watchdog + 0.5
+            )
+        port = sdk.PortHandler(c.dynamixel_port)
+        port.openPort()
+        handler = sdk.PacketHandler(2.0)
+        try:
+            for servo_id in xm430.SERVO_IDS:
+                value, result, _ = handler.read1ByteTxRx(port, servo_id, xm430.ADDR_BUS_WATCHDOG)
+                assert (result, value) == (sdk.COMM_SUCCESS, xm430.BUS_WATCHDOG_TRIPPED)
+            result, error = handler.write4ByteTxRx(port, 12, xm430.ADDR_GOAL_POSITION, xm430.CENTRE)
+            assert result == sdk.COMM_SUCCESS and error == 0x04  # Data Range Error: the goal is read-only
+        finally:
+            port.closePort()

@@ -3,6 +3,8 @@ and sync write, as status packets with the error byte a real servo would send.""
 
 from __future__ import annotations
 
+import time
+
 from envs.emulator import protocol2 as p2
 from envs.hardware import xm430
 
@@ -27,6 +29,7 @@ class Servo:
         self.set(xm430.ADDR_OPERATING_MODE, xm430.POSITION_MODE, 1)
         self.set(xm430.ADDR_GOAL_POSITION, xm430.CENTRE, 4)
         self.silent = False
+        self.last_instruction = time.monotonic()  # when an instruction packet last reached it
 
     def get(self, address: int, size: int) -> int:
         return int.from_bytes(self.table[address : address + size], "little")
@@ -46,6 +49,25 @@ class Servo:
         """What the encoder reads now (rad, rad/s)."""
         self.set(xm430.ADDR_PRESENT_POSITION, xm430.rad_to_raw(position), 4)
         self.set(xm430.ADDR_PRESENT_VELOCITY, int(round(velocity / xm430.VELOCITY_UNIT)), 4)
+
+    def watch(self, now: float) -> float | None:
+        """The Bus Watchdog: with the torque on and no instruction for longer than it allows, the servo
+        stops where it is and its goal values turn read-only; returns the silence (s) when it trips now."""
+        setting = self.table[xm430.ADDR_BUS_WATCHDOG]
+        silence = now - self.last_instruction
+        if not self.torque or not 0 < setting <= xm430.BUS_WATCHDOG_MAX:
+            return None
+        if silence <= setting * xm430.BUS_WATCHDOG_UNIT:
+            return None
+        self.table[xm430.ADDR_GOAL_POSITION : xm430.ADDR_GOAL_POSITION + 4] = self.table[
+            xm430.ADDR_PRESENT_POSITION : xm430.ADDR_PRESENT_POSITION + 4
+        ]
+        self.table[xm430.ADDR_BUS_WATCHDOG] = xm430.BUS_WATCHDOG_TRIPPED
+        return silence
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        return self.table[xm430.ADDR_BUS_WATCHDOG] == xm430.BUS_WATCHDOG_TRIPPED
 
     def fail(self, hardware_error: int) -> None:
         """A hardware error: the servo drops its torque and flags every status packet until rebooted."""
@@ -70,6 +92,11 @@ class Servo:
             return p2.ERROR_ACCESS  # EEPROM is locked while the torque is on
         if address == xm430.ADDR_TORQUE_ENABLE and data[0] and self.error_byte:
             return p2.ERROR_ACCESS  # no torque until the hardware error is cleared
+        goals = range(xm430.ADDR_GOAL_PWM, xm430.ADDR_GOAL_POSITION + 4)
+        if self.watchdog_tripped and any(a in goals for a in touched):
+            return p2.ERROR_DATA_RANGE  # the e-Manual's answer to a goal while the watchdog has tripped
+        if address == xm430.ADDR_BUS_WATCHDOG and data[0] not in (0, *range(1, xm430.BUS_WATCHDOG_MAX + 1)):
+            return p2.ERROR_DATA_RANGE
         self.table[address : address + len(data)] = data
         return 0
 
@@ -87,6 +114,9 @@ class Bus:
     def handle(self, packet: p2.Packet) -> bytes:
         """The status packets the bus sends back for ``packet`` (empty for broadcasts and silence)."""
         broadcast = packet.servo_id == p2.BROADCAST_ID
+        now = time.monotonic()
+        for servo in self.servos.values():  # every instruction reaches every servo's watchdog
+            servo.last_instruction = now
         if not packet.crc_ok:
             servo = self._answering(packet.servo_id)
             return p2.status(servo.servo_id, p2.ERROR_CRC | servo.error_byte) if servo else b""

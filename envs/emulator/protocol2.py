@@ -14,6 +14,7 @@ PING, READ, WRITE, SYNC_READ, SYNC_WRITE, STATUS = 0x01, 0x02, 0x03, 0x82, 0x83,
 # error byte of a status packet (low 7 bits; bit 7 is the hardware alert)
 ERROR_INSTRUCTION = 0x02
 ERROR_CRC = 0x03
+ERROR_DATA_RANGE = 0x04
 ERROR_DATA_LENGTH = 0x05
 ERROR_ACCESS = 0x07
 

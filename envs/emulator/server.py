@@ -230,6 +230,10 @@ class Emulator:
                 next_line = max(next_line + LINE_PERIOD, now - LINE_PERIOD)
             if self.faults:
                 self._apply_faults(None if self._torque_since is None else now - self._torque_since)
+            for servo_id, servo in self.servos.items():
+                silence = servo.watch(now)
+                if silence is not None:
+                    self.log(f"bus watchdog {servo_id}: stopped after {silence:.2f} s without an instruction")
             if self.parent is not None and now >= next_parent_check:
                 next_parent_check = now + PARENT_CHECK_PERIOD
                 if os.getppid() != self.parent:  # re-parented: the process that started it is gone

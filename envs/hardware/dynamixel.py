@@ -65,16 +65,16 @@ class DynamixelBus:
     def _servo(self, servo_id: int) -> str:
         return f"servo {servo_id} ({self.names[servo_id]}) on {self.port}"
 
-    def _check(self, servo_id: int, result: int, error: int, doing: str) -> None:
+    def _check(self, servo_id: int, result: int, error: int, doing: str, alert_ok: bool = False) -> None:
         if result != sdk.COMM_SUCCESS:
             raise HardwareError(
                 f"{self._servo(servo_id)} does not answer {doing}: {self._packets.getTxRxResult(result)}"
             )
-        if error & xm430.ALERT_BIT:
+        if error & xm430.ALERT_BIT and not alert_ok:
             raise HardwareError(
                 f"{self._servo(servo_id)} reports a hardware error: {self.hardware_error(servo_id)}"
             )
-        if error:
+        if error & ~xm430.ALERT_BIT:
             raise HardwareError(
                 f"{self._servo(servo_id)} refused {doing}: {self._packets.getRxPacketError(error)}"
             )
@@ -114,28 +114,38 @@ class DynamixelBus:
                 return
             self._port.clearPort()
 
-    def write1(self, servo_id: int, address: int, value: int, doing: str) -> None:
-        """Write one byte; a lost status packet is asked again (the same write twice is the same write)."""
+    def write1(self, servo_id: int, address: int, value: int, doing: str, alert_ok: bool = False) -> None:
+        """Write one byte; a lost status packet is asked again (the same write twice is the same write).
+        ``alert_ok``: a servo in hardware error that took the write has done it (its torque is off)."""
         with self._port_failures(f"{doing} of servo {servo_id} ({self.names[servo_id]})"):
             for _ in range(STATUS_ATTEMPTS):
                 result, error = self._packets.write1ByteTxRx(self._port, servo_id, address, value)
                 if result == sdk.COMM_SUCCESS:
                     break
                 self._drain()  # the late answer, if it comes, is not the next write's
-        self._check(servo_id, result, error, doing)
+        self._check(servo_id, result, error, doing, alert_ok)
 
     def set_torque(self, on: bool) -> None:
         for servo_id in self.ids:
             self.write1(servo_id, xm430.ADDR_TORQUE_ENABLE, int(on), f"torque {'on' if on else 'off'}")
 
+    def set_bus_watchdog(self, seconds: float) -> None:
+        """Every servo stops by itself after ``seconds`` without an instruction (0: never); also clears
+        a watchdog that tripped before (a host that died)."""
+        units = round(seconds / xm430.BUS_WATCHDOG_UNIT)
+        for servo_id in self.ids:
+            self.write1(servo_id, xm430.ADDR_BUS_WATCHDOG, units, "bus watchdog")
+
     def torque_off_best_effort(self) -> list[str]:
-        """Torque off on every servo that still answers; the problems, for the report (never raises)."""
+        """Torque off (and then its bus watchdog) on every servo that still answers; the problems, for the
+        report (never raises)."""
         # an interrupted transaction (Ctrl-C inside the SDK) leaves the port marked in use: take it back
         self._port.is_using = False
         problems = []
         for servo_id in self.ids:
             try:
-                self.write1(servo_id, xm430.ADDR_TORQUE_ENABLE, 0, "torque off")
+                self.write1(servo_id, xm430.ADDR_TORQUE_ENABLE, 0, "torque off", alert_ok=True)
+                self.write1(servo_id, xm430.ADDR_BUS_WATCHDOG, 0, "bus watchdog off", alert_ok=True)
             except PortFailure as error:  # no servo after this one can be reached either
                 rest = self.ids[self.ids.index(servo_id) :]
                 problems.append(f"{error}; servos {', '.join(map(str, rest))} not reached")

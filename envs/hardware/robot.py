@@ -43,6 +43,7 @@ class HardwareConfig:
     identify_timeout: float = 3.0  # s for the Arduino to answer '?' (an Uno reboots when its port opens)
     placement_tolerance: float = 0.03  # rad: how close the lever must be to an episode's start angle
     placement_timeout: float = 120.0  # s the operator has to put the lever there
+    bus_watchdog: float = 0.5  # s without an instruction before the servos stop by themselves (XM430's)
 
     def __post_init__(self):
         for name in ("dynamixel_port", "lever_port"):
@@ -64,12 +65,21 @@ class HardwareConfig:
             value = getattr(self, name)
             if not 0 < value <= bound:  # also refuses nan
                 raise ValueError(f"{name}={value} must be positive and at most {bound:g}")
+        if self.bus_watchdog < xm430.BUS_WATCHDOG_UNIT:  # it would round to 0: no watchdog
+            unit = xm430.BUS_WATCHDOG_UNIT
+            raise ValueError(f"bus_watchdog={self.bus_watchdog} s must be at least {unit} s")
         if self.reset_step > self.max_step:
             raise ValueError(f"reset_step={self.reset_step} must not exceed max_step={self.max_step}")
 
     def check_control_period(self, control_period: float) -> None:
-        """ValueError unless a servo can follow ``max_step`` in one ``control_period``: a larger step is a
-        goal the servo lags behind, so the step limit would no longer bound how far the arm moves."""
+        """ValueError unless a servo can follow ``max_step`` in one ``control_period`` (a larger step is a
+        goal the servo lags behind, so the step limit would no longer bound how far the arm moves) and the
+        bus watchdog outlasts two periods."""
+        if self.bus_watchdog < 2 * control_period:
+            raise ValueError(
+                f"bus_watchdog={self.bus_watchdog} s must be at least two control periods "
+                f"({2 * control_period:g} s), or the servos stop between two commands"
+            )
         reachable = XM430_MAX_SPEED * control_period
         if self.max_step > reachable:
             raise ValueError(
@@ -87,6 +97,7 @@ BOUNDS = {
     "identify_timeout": 60.0,  # s
     "placement_tolerance": 0.2,  # rad
     "placement_timeout": 3600.0,  # s
+    "bus_watchdog": xm430.BUS_WATCHDOG_MAX * xm430.BUS_WATCHDOG_UNIT,  # s: the register's range
 }
 
 
@@ -139,9 +150,12 @@ class Robot:
             self.bus.write1(c.servo_ids[4], xm430.ADDR_OPERATING_MODE, gripper_mode, "operating mode")
             self.sensor = LeverSensor(c.lever_port, c.lever_baud, c.adc_zero, c.rad_per_count)
             self.sensor.identify(c.identify_timeout)
+            self.bus.set_bus_watchdog(0)  # clear one that tripped when a host died
             self._measured, _ = self.bus.read_state()
             self.bus.write_goals(self._measured)  # torque on without a jump
             self.bus.set_torque(True)
+            # from now on the servos stop by themselves if this host goes silent (kill -9, a hang)
+            self.bus.set_bus_watchdog(c.bus_watchdog)
         except BaseException:
             self.disconnect()
             raise

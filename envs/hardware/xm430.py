@@ -24,6 +24,8 @@ ADDR_BAUD_RATE = 8
 ADDR_OPERATING_MODE = 11
 ADDR_TORQUE_ENABLE = 64
 ADDR_HARDWARE_ERROR = 70
+ADDR_BUS_WATCHDOG = 98  # 1..127 x 20 ms without an instruction: the servo stops; 0 off; -1 (255) tripped
+ADDR_GOAL_PWM = 100  # the goal values, from here through goal position, are read-only once it trips
 ADDR_GOAL_CURRENT = 102
 ADDR_PROFILE_VELOCITY = 112
 ADDR_GOAL_POSITION = 116
@@ -34,6 +36,10 @@ ADDR_PRESENT_POSITION = 132
 CONTROL_TABLE_SIZE = 147  # through the last RAM item the XM430 has before its indirect area
 EEPROM_END = 64  # addresses below are EEPROM: writable only with torque off
 BAUD_RATE_CODE = 3  # 1 Mbps, as the OpenMANIPULATOR-X is configured
+
+BUS_WATCHDOG_UNIT = 0.02  # s per unit of Bus Watchdog
+BUS_WATCHDOG_MAX = 127
+BUS_WATCHDOG_TRIPPED = 0xFF  # -1: it stopped the servo; cleared by writing 0
 
 POSITION_MODE = 3
 CURRENT_BASED_POSITION_MODE = 5  # the gripper's mode: grips with a limited current
