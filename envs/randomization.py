@@ -16,7 +16,8 @@ Range = tuple[float, float]
 class DynamicsRandomization:
     """Ranges sampled uniformly, once per episode, when ``enabled``."""
 
-    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+    # workflow files: unknown keys, NaN and infinities are errors
+    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False}
 
     enabled: bool = False
     lever_friction: Range = (0.03, 0.08)  # N·m of Coulomb friction at the lever axis

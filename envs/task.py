@@ -66,7 +66,8 @@ RESET_OPTIONS = ("start", "lever_angle", "goal", "lever_position")
 class TaskConfig:
     """Everything that defines the task; defaults are the paper's numbers and ours from docs/task.md."""
 
-    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+    # workflow files: unknown keys, NaN and infinities are errors
+    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False}
 
     horizon: StrictInt = 100  # steps per episode (ours); success does not end an episode
     control_period: float = 0.05  # s per step (ours)
@@ -83,6 +84,8 @@ class TaskConfig:
     randomization: DynamicsRandomization = DynamicsRandomization()  # off unless enabled
 
     def __post_init__(self):
+        if self.horizon > 10_000:
+            raise ValueError(f"horizon={self.horizon} is more than 10,000 steps (a bound against typos)")
         for name in ("horizon", "control_period", "action_scale", "success_threshold", "angle_range"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")

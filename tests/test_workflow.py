@@ -305,12 +305,28 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
     assert listing.returncode == 0 and "CACHED" in listing.stdout and "smoke" in listing.stdout
 
 
+def test_a_workflow_file_that_is_not_utf8_is_one_line_naming_its_line(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "latin.yaml").write_bytes(
+        "name: x\ndescription: caf\xe9\nstages:\n  a: {kind: train}\n".encode("latin-1")
+    )
+    result = CliRunner().invoke(app, ["run", "latin.yaml", "--dry-run"])
+    assert (
+        result.exit_code == 2 and result.stderr.strip() == "error: latin.yaml:2: not UTF-8 text (byte 0xe9)"
+    )
+
+
 def test_an_unsafe_limit_is_refused_by_a_dry_run_too(tmp_path, monkeypatch):
     message = "stages.d.params.hardware: max_step=-1.0 must be positive and at most 0.5"
     assert_refused(tmp_path, monkeypatch, DEPLOY, ["d.hardware.max_step=-1"], message, ["run", "--dry-run"])
 
 
 DEPLOY = "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    needs: [a]\n"
+TRAIN = "name: x\nstages:\n  a: {kind: train}\n"
 
 
 @pytest.mark.parametrize(
@@ -451,14 +467,59 @@ DEPLOY = "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    need
             [],
             ":3: stages.d.needs: the deploy stage needs a train stage",
         ),
+        # numbers and names the schema let through before
+        (TRAIN, ["a.agent.lr_actor=.nan"], "stages.a.params.agent.lr_actor: Input should be a finite number"),
+        (TRAIN, ["a.task.action_scale=.inf"], "stages.a.params.task.action_scale: Input should be a finite"),
+        (TRAIN, ["a.agent.gamma=1.5"], "stages.a.params.agent: gamma=1.5 must be in (0, 1)"),
+        (TRAIN, ["a.agent.polyak=-0.1"], "stages.a.params.agent: polyak=-0.1 must be in [0, 1]"),
+        (TRAIN, ["a.agent.random_eps=2"], "stages.a.params.agent: random_eps=2.0 must be in [0, 1]"),
+        (
+            TRAIN,
+            ["a.agent.upstream_replay_share=.nan"],
+            "agent.upstream_replay_share: Input should be a finite",
+        ),
+        (
+            TRAIN,
+            ["a.eval_episodes=1000000000"],
+            "stages.a.params.eval_episodes: Input should be less than or",
+        ),
+        (TRAIN, ["a.agent.buffer_size=1000000000000"], "buffer_size=1000000000000 is more than 100,000,000"),
+        (TRAIN, ["a.task.horizon=100000000"], "task: horizon=100000000 is more than 10,000 steps"),
+        (
+            "name: x\nstages:\n  pre'train: {kind: train}\n",
+            [],
+            "bad.yaml:3: stages.pre'train: stage name \"pre'train\" must be 1 to 100 letters, digits",
+        ),
+        (
+            "name: " + "x" * 600 + "\nstages:\n  a: {kind: train}\n",
+            [],
+            "name: String should have at most 100",
+        ),
+        (  # a billion-laughs file: each alias list holds nine of the one before
+            "a: &a [x, x, x, x, x, x, x, x, x]\n"
+            + "".join(f"{n}: &{n} [{', '.join([f'*{p}'] * 9)}]\n" for p, n in zip("abcdefgh", "bcdefghi"))
+            + "name: x\nstages:\n  a: {kind: train}\n",
+            [],
+            "bad.yaml:2: YAML aliases (*name) are not allowed in a workflow file",
+        ),
+        (
+            "name: x\nstages:\n  a: {kind: train, params: " + "[" * 5000 + "]" * 5000 + "}\n",
+            [],
+            "bad.yaml:3: nested more than 40 levels deep",
+        ),
         # safety limits: a negative step would drive every joint 1 rad a step past its limits
         (DEPLOY, ["d.hardware.max_step=-1"], "stages.d.params.hardware: max_step=-1.0 must be positive"),
         (
             DEPLOY,
             ["d.hardware.lever_timeout=.inf"],
-            "hardware: lever_timeout=inf must be positive and at most 1",
+            "hardware.lever_timeout: Input should be a finite number",
         ),
-        (DEPLOY, ["d.hardware.max_step=.nan"], "stages.d.params.hardware: max_step=nan must be positive"),
+        (DEPLOY, ["d.hardware.max_step=.nan"], "stages.d.params.hardware.max_step: Input should be a finite"),
+        (
+            DEPLOY,
+            ["d.hardware.lever_timeout=30"],
+            "hardware: lever_timeout=30.0 must be positive and at most 1",
+        ),
         (
             DEPLOY,
             ["d.hardware.max_step=0.3"],

@@ -27,7 +27,8 @@ from envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN, XM43
 class HardwareConfig:
     """Ports, calibration, the measured lever position and the safety limits of one lab's set-up."""
 
-    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+    # workflow files: unknown keys, NaN and infinities are errors
+    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False}
 
     dynamixel_port: str = "/dev/ttyUSB0"  # the U2D2
     dynamixel_baud: int = xm430.BAUD_RATE

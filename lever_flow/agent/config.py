@@ -18,26 +18,40 @@ class DemonstrationConfig:
     ``episodes``; a train stage that needs it draws ``batch_share`` of every batch from them and adds the
     Q-filtered behaviour-cloning loss, weighted ``bc_weight``, to the actor's."""
 
-    __pydantic_config__ = {"extra": "forbid"}
+    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False}
 
     episodes: StrictInt = 100  # oracle episodes the demonstrate stage records
     batch_share: float = 0.25  # share of every batch drawn from the demonstrations, HER-relabelled too
     bc_weight: float = 1.0  # weight of the Q-filtered behaviour cloning in the actor's loss
 
     def __post_init__(self):
-        if self.episodes < 1:
-            raise ValueError(f"episodes={self.episodes} must be at least 1")
+        if not 1 <= self.episodes <= 100_000:
+            raise ValueError(f"episodes={self.episodes} must be 1 to 100,000")
         if not 0.0 < self.batch_share < 1.0:  # NaN too
             raise ValueError(f"batch_share={self.batch_share} must be in (0, 1)")
         if not (self.bc_weight >= 0.0 and math.isfinite(self.bc_weight)):
             raise ValueError(f"bc_weight={self.bc_weight} must be finite and not negative")
 
 
+# upper bounds of AgentConfig's counts: a mistyped 1e9 would allocate for minutes, then fail
+COUNT_BOUNDS = {
+    "batch_size": 65_536,
+    "buffer_size": 100_000_000,
+    "updates_per_cycle": 100_000,
+    "episodes_per_cycle": 10_000,
+    "epochs": 100_000,
+    "episodes_per_epoch": 100_000,
+    "test_episodes": 1_000,
+    "torch_threads": 256,
+}
+
+
 @dataclass(frozen=True)
 class AgentConfig:
     """DDPG + HER hyperparameters and the training budget."""
 
-    __pydantic_config__ = {"extra": "forbid"}  # workflow files: unknown keys are errors
+    # workflow files: unknown keys, NaN and infinities are errors
+    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False}
 
     algorithm: str = "ddpg"  # or "td3": twin critics, target policy smoothing, delayed actor updates
     lr_actor: float = 1e-3  # 8e-4 in the fine-tune simulator
@@ -86,6 +100,17 @@ class AgentConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        if not 0.0 < self.gamma < 1.0:
+            raise ValueError(f"gamma={self.gamma} must be in (0, 1)")
+        for name in ("polyak", "noise_eps", "random_eps"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}={getattr(self, name)} must be in [0, 1]")
+        for name, most in COUNT_BOUNDS.items():
+            if getattr(self, name) > most:
+                value = getattr(self, name)
+                raise ValueError(f"{name}={value} is more than {most:,} (a bound against typos)")
+        if not self.hidden_sizes or not all(1 <= size <= 4096 for size in self.hidden_sizes):
+            raise ValueError(f"hidden_sizes={self.hidden_sizes} must be 1 to 4096 units per layer")
         for name in ("action_l2", "gripper_action_l2"):
             if not (getattr(self, name) >= 0.0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}={getattr(self, name)} must be finite and not negative")
@@ -146,7 +171,7 @@ class CollectorConfig:
     the training process updates on the last ones (``AsyncCollector``), so they come from the policy
     one cycle older; it is seeded once, so a resumed run does not repeat the episodes exactly."""
 
-    __pydantic_config__ = {"extra": "forbid"}
+    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False}
 
     workers: StrictInt = 1
     backend: CollectorBackend = "local"
@@ -154,8 +179,8 @@ class CollectorConfig:
     def __post_init__(self):
         if self.backend not in COLLECTOR_BACKENDS:
             raise ValueError(f"backend={self.backend!r} is not one of {', '.join(COLLECTOR_BACKENDS)}")
-        if self.workers < 1:
-            raise ValueError(f"workers={self.workers} must be at least 1")
+        if not 1 <= self.workers <= 256:
+            raise ValueError(f"workers={self.workers} must be 1 to 256")
         if self.backend == "local" and self.workers != 1:
             raise ValueError(
                 f"workers={self.workers} needs backend multiprocess or ray (local is one process)"

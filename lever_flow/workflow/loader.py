@@ -35,8 +35,33 @@ class _DuplicateKey(yaml.constructor.ConstructorError):
     """A mapping key given twice."""
 
 
+MAX_DEPTH = 40  # nesting of a workflow file (its own is 5 deep): deeper is a hostile file, or a mistake
+
+
+class _Refused(yaml.constructor.ConstructorError):
+    """YAML that is valid but not a workflow file's: an alias, or nesting past ``MAX_DEPTH``."""
+
+
 class _Loader(yaml.SafeLoader):
-    """Safe YAML that refuses a repeated mapping key (PyYAML keeps the last one, silently)."""
+    """Safe YAML that refuses a repeated mapping key (PyYAML keeps the last one, silently), aliases (a few
+    hundred bytes of nested aliases expand to gigabytes) and nesting deeper than ``MAX_DEPTH``."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            raise _Refused(
+                problem="YAML aliases (*name) are not allowed in a workflow file: write the values out",
+                problem_mark=self.peek_event().start_mark,
+            )
+        self._depth = getattr(self, "_depth", 0) + 1
+        try:
+            if self._depth > MAX_DEPTH:
+                raise _Refused(
+                    problem=f"nested more than {MAX_DEPTH} levels deep",
+                    problem_mark=self.peek_event().start_mark,
+                )
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
         seen = set()
@@ -132,7 +157,8 @@ def _error(origin: _Origin, prefix: Key, error: pydantic.ValidationError) -> Wor
     if first["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
         message = "unknown key"
     elif "input" in first and not isinstance(first["input"], dict):
-        message += f" (got {first['input']!r})"
+        got = repr(first["input"])
+        message += f" (got {got if len(got) <= 60 else got[:57] + '...'})"  # one line, even for a long value
     return WorkflowError(f"{origin.where(key)}: {dotted}: {message}")
 
 
@@ -146,16 +172,21 @@ def _validated(origin: _Origin, document: dict) -> Workflow:
 def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> LoadedWorkflow:
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise WorkflowError(f"{path}: cannot read the workflow file ({error.strerror})") from None
+    except UnicodeDecodeError as error:
+        line = path.read_bytes()[: error.start].count(b"\n") + 1
+        raise WorkflowError(
+            f"{path}:{line}: not UTF-8 text (byte {error.object[error.start]:#04x})"
+        ) from None
     try:
         document = yaml.load(text, _Loader)
-        origin = _Origin(path, _lines(yaml.compose(text)) if text.strip() else {})
+        origin = _Origin(path, _lines(yaml.compose(text, _Loader)) if text.strip() else {})
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark else str(path)
-        invalid = "" if isinstance(error, _DuplicateKey) else "not valid YAML: "
+        invalid = "" if isinstance(error, (_DuplicateKey, _Refused)) else "not valid YAML: "
         raise WorkflowError(f"{where}: {invalid}{getattr(error, 'problem', error)}") from None
     if not isinstance(document, dict):
         raise WorkflowError(f"{path}: a workflow is a mapping with 'name' and 'stages'")

@@ -6,6 +6,7 @@ A stage's parameters are validated against the same config objects the code runs
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -61,7 +62,7 @@ class DemonstrateParams(BaseModel):
     """A ``demonstrate`` stage: episodes of the scripted oracle (``envs.oracle``), recorded for the train
     stages that need it."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     backend: Backend = "pybullet"
     # its ``episodes``: how many are recorded (batch_share and bc_weight are the train stage's agent's)
     demonstrations: DemonstrationConfig = DemonstrationConfig()
@@ -87,12 +88,13 @@ class TrainParams(BaseModel):
     """A ``train`` stage: pretraining, or fine-tuning from the policy of the train stage it needs; with
     the demonstrations of the demonstrate stage it needs, if it needs one."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     backend: Backend = "pybullet"
     agent: AgentConfig = AgentConfig()
     collector: CollectorConfig = CollectorConfig()  # where episodes are collected: this process, or workers
     task: TaskConfig = TaskConfig()
-    eval_episodes: Annotated[StrictInt, Field(ge=1)] = 100  # held-out seeded episodes scored after training
+    # held-out seeded episodes scored after training
+    eval_episodes: Annotated[StrictInt, Field(ge=1, le=10_000)] = 100
 
     @field_validator("collector")
     @classmethod
@@ -117,7 +119,7 @@ class TrainParams(BaseModel):
 class DeployParams(BaseModel):
     """A ``deploy`` stage: the upstream train stage's policy on the real arm, or on its emulator."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     emulate: bool = True  # start `lever-flow emulate` and deploy on it instead of the arm
     # reset options of each episode (see envs.task.RESET_OPTIONS); without lever_position, the
     # hardware's measured one
@@ -163,7 +165,7 @@ Masker = Literal["independent", "correlation"]
 class SecondEstimatorParams(BaseModel):
     """shap's model-agnostic PermutationExplainer, run beside DeepExplainer on the same background."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     masker: Masker = "independent"
     max_evals: Annotated[StrictInt, Field(ge=50)] = 500  # model evaluations per explained step
     background_samples: Annotated[StrictInt, Field(ge=1)] = 100  # background rows each evaluation averages
@@ -173,7 +175,7 @@ class SecondEstimatorParams(BaseModel):
 class ExplainParams(BaseModel):
     """An ``explain`` stage: SHAP attributions of the deployed policy over one of the deploy episodes."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     explained_episode: Annotated[StrictInt, Field(ge=0)] = 0  # the paper explained its first episode
     background_episodes: list[Annotated[StrictInt, Field(ge=0)]] | None = None  # None: all the other episodes
     second_estimator: SecondEstimatorParams = SecondEstimatorParams()
@@ -193,7 +195,7 @@ class ExplainParams(BaseModel):
 
 
 class Stage(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     kind: StageKindName
     needs: list[str] = []
     params: dict[str, Any] = {}
@@ -204,11 +206,28 @@ class Stage(BaseModel):
         return {} if params is None else params  # an empty ``params:`` in YAML
 
 
+NAME_LENGTH = 100
+STAGE_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+
+
 class Workflow(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: Annotated[str, Field(min_length=1)]  # the MLflow experiment's
-    description: str = ""
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    # the MLflow experiment's name; a stage's is its runs' and goes into MLflow's search filters: letters,
+    # digits and - _ . only, and short enough for MLflow (names and tags of at most 500 characters)
+    name: Annotated[str, Field(min_length=1, max_length=NAME_LENGTH)]
+    description: Annotated[str, Field(max_length=5000)] = ""
     stages: Annotated[dict[str, Stage], Field(min_length=1)]
+
+    @field_validator("stages")
+    @classmethod
+    def _stage_names(cls, stages: dict[str, Stage]) -> dict[str, Stage]:
+        for name in stages:
+            if not STAGE_NAME.fullmatch(name) or len(name) > NAME_LENGTH:
+                raise KeyedValueError(
+                    (name,),
+                    f"stage name {name[:40]!r} must be 1 to {NAME_LENGTH} letters, digits, '-', '_' or '.'",
+                )
+        return stages
 
     @model_validator(mode="after")
     def _graph(self) -> Workflow:
