@@ -3,11 +3,12 @@
 # TaskConfig, which are the paper's table (lever_flow/agent/config.py, envs/task.py).
 #
 # The budget, as we read the paper: "50 epochs with 30 training episodes in each" counts cycles of the HER
-# reference code, each of which collects 2 episodes, so an epoch is 60 episodes (3,000 in all) and the
-# fine-tune's 300 episodes are 10 such epochs (600). Read as 1,500 episodes (at the reference code's 40 updates
-# a cycle) no seed reaches 0.95 held-out (0.78-0.87); read as 3,000 at 20 updates a cycle (n_batches, which the
-# paper does not fix, halved: the same 30,000 updates, so about the same wall time) seeds 0-2 reach 0.98, 0.96
-# and 0.98. Measured by benchmarks/learning.py (docs/benchmarks.md).
+# reference code, each of which collects 2 episodes, so an epoch is 60 episodes (3,000 in all), at the
+# reference code's 40 updates a cycle (n_batches, which the paper does not fix); the fine-tune's 300
+# episodes are 10 such epochs (600), at 20 updates a cycle. Measured by benchmarks/learning.py on the same
+# 100 held-out episodes (docs/benchmarks.md): read as 1,500 episodes no seed reaches 0.95 (0.78-0.87); as
+# 3,000 at 20 updates a cycle seeds 0-2 reach 0.98, 0.96, 0.98, but seed 0 misses one of the paper's five
+# test episodes; as 3,000 at 40 seeds 0 and 1 reach 0.99 and 1.00 and solve all five.
 name: paper
 description: pretrain (PyBullet, 50 x 60 episodes) -> finetune (MuJoCo, 600 episodes) -> deploy -> explain
 stages:
@@ -15,7 +16,7 @@ stages:
     kind: train
     params:
       backend: pybullet
-      agent: {epochs: 50, episodes_per_epoch: 60, updates_per_cycle: 20, lr_actor: 1.0e-3, lr_critic: 1.0e-3}
+      agent: {epochs: 50, episodes_per_epoch: 60, lr_actor: 1.0e-3, lr_critic: 1.0e-3}
   finetune:
     kind: train
     needs: [pretrain]
