@@ -509,3 +509,19 @@ def test_runs_started_at_once_in_a_new_folder_all_finish(tmp_path):
     ]
     errors = [process.communicate(timeout=300)[1] for process in started]
     assert [process.returncode for process in started] == [0] * 4, "\n".join(e[-1500:] for e in errors)
+
+
+def test_a_damaged_upstream_checkpoint_is_one_line_naming_the_run(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    first = run_in(tmp_path, "run", tiny(tmp_path))  # pretrain, then deploy on the emulator
+    assert first.returncode == 0, first.stderr[-2000:]
+    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    (pretrain,) = c.search_runs(["1"], "tags.`lever_flow.stage` = 'pretrain'")
+    (stored,) = tmp_path.glob(f"mlruns/1/{pretrain.info.run_id}/artifacts/checkpoint/agent.pt")
+    stored.write_bytes(b"not a checkpoint")  # a damaged disk, or a file planted in a shared store
+    again = run_in(tmp_path, "stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"])
+    said = [line for line in again.stderr.splitlines() if line.startswith(("error", "Traceback"))]
+    assert again.returncode == 2 and len(said) == 1, again.stderr[-2000:]
+    assert f"the checkpoint of train run {pretrain.info.run_id}: " in said[0], said
+    assert "not a lever-flow checkpoint" in said[0]

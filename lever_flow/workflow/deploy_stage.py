@@ -17,6 +17,7 @@ from lever_flow.episodes import EpisodeRecord, run_episode
 from lever_flow.workflow.kinds import KINDS, Upstream, needed_upstream
 from lever_flow.workflow.loader import WorkflowError
 from lever_flow.workflow.schema import DeployParams
+from lever_flow.workflow.train_stage import checkpoint_of
 
 EMULATOR_LOG = "emulator.log"  # what the emulator said (torque changes, faults), on the stage's run
 
@@ -28,7 +29,7 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
         checkpoint = mlflow.artifacts.download_artifacts(
             run_id=source.run_id, artifact_path=KINDS["train"].output, dst_path=workdir
         )
-        policy = Agent.load(checkpoint).state_policy()
+        policy = checkpoint_of(source.run_id, Agent.load, checkpoint).state_policy()
     mlflow.set_tag(tracking.tag("policy_from"), source.run_id)
     hardware = params.hardware
     episodes = [{"lever_position": hardware.lever_position, **options} for options in params.episodes]

@@ -20,6 +20,7 @@ from lever_flow.review import DEPLOY_EPISODES_DIR, load_episodes, recording_id
 from lever_flow.workflow.kinds import KINDS, Upstream, needed_upstream
 from lever_flow.workflow.loader import WorkflowError
 from lever_flow.workflow.schema import ExplainParams
+from lever_flow.workflow.train_stage import checkpoint_of
 
 OUTPUT = Path(KINDS["explain"].output)  # DeepExplainer's attributions, the artefact handed downstream
 EXPLAIN_DIR, SHAP_VALUES = OUTPUT.parent.as_posix(), OUTPUT.name
@@ -113,7 +114,7 @@ def _load_policy(train_run: str, workdir: str) -> Agent:
         )
     except mlflow.exceptions.MlflowException:
         raise WorkflowError(f"train run {train_run} (the deployed policy) has no {checkpoint}") from None
-    return Agent.load(path)
+    return checkpoint_of(train_run, Agent.load, path)
 
 
 def _write_outputs(

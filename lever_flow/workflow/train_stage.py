@@ -18,11 +18,12 @@ from mlflow.types import Schema, TensorSpec
 from envs import env_class
 from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow import tracking
-from lever_flow.agent.train import Agent, EpochMetrics, held_out_seeds, train
+from lever_flow.agent.train import Agent, CheckpointError, EpochMetrics, held_out_seeds, train
 from lever_flow.demonstrations import Demonstrations
 from lever_flow.episodes import run_episode, run_episodes, summary
 from lever_flow.review import TEST_EPISODES_DIR, log_episodes
 from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
+from lever_flow.workflow.loader import WorkflowError
 from lever_flow.workflow.schema import TrainParams
 
 CHECKPOINT = KINDS["train"].output  # artefact path of a train stage's checkpoint
@@ -43,7 +44,7 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             checkpoint = mlflow.artifacts.download_artifacts(
                 run_id=start_from.run_id, artifact_path=CHECKPOINT, dst_path=workdir
             )
-            agent = Agent.fine_tune_from(checkpoint, config)
+            agent = checkpoint_of(start_from.run_id, Agent.fine_tune_from, checkpoint, config)
             mlflow.set_tag(tracking.tag("init_from"), start_from.run_id)
             with contextlib.closing(make_env()) as env:
                 zero_shot = summary(run_episodes(env, agent.state_policy(), seeds))
@@ -51,11 +52,10 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
         attempt = interrupted_attempt()
         if attempt is not None:  # this stage was stopped part-way before: on from its last epoch
             Path(workdir, "attempt").mkdir()
-            agent = Agent.load(
-                mlflow.artifacts.download_artifacts(
-                    run_id=attempt, artifact_path=CHECKPOINT, dst_path=str(Path(workdir, "attempt"))
-                )
+            local = mlflow.artifacts.download_artifacts(
+                run_id=attempt, artifact_path=CHECKPOINT, dst_path=str(Path(workdir, "attempt"))
             )
+            agent = checkpoint_of(attempt, Agent.load, local)
             mlflow.set_tag(tracking.tag("resumed_from"), attempt)
             print(f"resuming from epoch {agent.epoch} of run {attempt}", flush=True)
         demonstrations = None
@@ -117,6 +117,15 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
     test_summary = log_episodes(test, TEST_EPISODES_DIR)
     mlflow.log_metrics({tracking.TEST_PREFIX + k: v for k, v in test_summary.items()}, step=agent.epoch)
     return {tracking.METRIC_EVAL_SUCCESS: held_out["success_rate"]}
+
+
+def checkpoint_of(run_id: str, load, *args):
+    """``load(*args)`` of a train run's checkpoint; one line naming the run if the file is not one (it was
+    damaged, or planted in a shared store)."""
+    try:
+        return load(*args)
+    except CheckpointError as error:
+        raise WorkflowError(f"the checkpoint of train run {run_id}: {error}") from None
 
 
 def interrupted_attempt() -> str | None:
