@@ -344,3 +344,15 @@ def test_a_checkpoint_holding_objects_is_refused_in_one_line_and_runs_nothing(tm
         read_checkpoint(path)
     assert "\n" not in str(refused.value) and "train it again" in str(refused.value)
     assert "this ran" not in capsys.readouterr().out
+
+
+def test_training_that_diverges_stops_in_one_line_before_the_policy_collects_again():
+    from lever_flow.agent.train import TrainingDiverged
+
+    def poison(metrics, agent):  # as an exploding gradient leaves it: the critic's weights are NaN
+        with torch.no_grad():
+            next(agent.critic.parameters()).fill_(float("nan"))
+
+    config = dataclasses.replace(TINY, epochs=3)
+    with pytest.raises(TrainingDiverged, match=r"^training diverged in epoch 2 \(critic_loss nan"):
+        train(PointGoalEnv, config, on_epoch=poison, progress=False)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import os
 import pickle
 import random
@@ -287,6 +288,21 @@ class Agent:
         return agent
 
 
+class TrainingDiverged(ValueError):
+    """A loss that is no longer a number: the networks hold NaN or infinities."""
+
+
+def check_finite(losses: dict, agent: Agent) -> None:
+    """``TrainingDiverged`` unless every loss of the last update is finite."""
+    bad = {name: float(value) for name, value in losses.items() if not math.isfinite(float(value))}
+    if bad:
+        said = ", ".join(f"{name} {value}" for name, value in bad.items())
+        raise TrainingDiverged(
+            f"training diverged in epoch {agent.epoch + 1} ({said}): try lower learning rates; no policy "
+            "of it is kept"
+        )
+
+
 class CheckpointError(ValueError):
     """A file that is not a lever-flow checkpoint."""
 
@@ -547,6 +563,7 @@ def train(
             drawn = agent.sample(config.updates_per_cycle, config.batch_size)
             for batch in drawn.unbind(0):
                 losses.append(agent.update(batch))
+            check_finite(losses[-1], agent)  # before a diverged policy collects or is saved
             agent.target_updater.step()
             update_time += time.perf_counter() - t
             bar.update()

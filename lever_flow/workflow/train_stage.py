@@ -18,7 +18,14 @@ from mlflow.types import Schema, TensorSpec
 from envs import env_class
 from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow import tracking
-from lever_flow.agent.train import Agent, CheckpointError, EpochMetrics, held_out_seeds, train
+from lever_flow.agent.train import (
+    Agent,
+    CheckpointError,
+    EpochMetrics,
+    TrainingDiverged,
+    held_out_seeds,
+    train,
+)
 from lever_flow.demonstrations import Demonstrations
 from lever_flow.episodes import run_episode, run_episodes, summary
 from lever_flow.review import TEST_EPISODES_DIR, log_episodes
@@ -94,14 +101,17 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             agent.save(path, include_replay=True)
             mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
 
-        result = train(
-            make_env,
-            config,
-            agent=agent,
-            collection=params.collector,
-            on_epoch=log_epoch,
-            demonstrations=demonstrations,
-        )
+        try:
+            result = train(
+                make_env,
+                config,
+                agent=agent,
+                collection=params.collector,
+                on_epoch=log_epoch,
+                demonstrations=demonstrations,
+            )
+        except TrainingDiverged as error:
+            raise WorkflowError(str(error)) from None
         agent = result.agent
         # with the replay: the checkpoint resumes exactly, and a fine-tune downstream draws on its episodes
         # (upstream_replay_share)
