@@ -1,0 +1,287 @@
+"""What lever-flow does when things go wrong: every fault of issue #23 against a scratch store and the
+emulator, as a user's shell meets it (the ``lever-flow`` console script in a subprocess).
+
+    python benchmarks/faults.py [--only NAME,NAME] [--keep DIR]
+
+Each case runs in a folder of its own (its default store, and TMPDIR inside it). One table row a case: what
+happened (the last line the command said), its exit code, the runs it left RUNNING in the store, the servos'
+torque after it (from the emulator's log: every servo that went on went off, or '-' where nothing ran on
+the arm), and what it left behind (files in its TMPDIR, partial checkpoints). Target: every row safe,
+0 RUNNING, torque off, nothing left. A final JSON line holds the rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+ROOT = Path(__file__).resolve().parent.parent
+LEVER_FLOW = str(Path(sys.executable).parent / "lever-flow")
+# a pretrain of a few seconds, a deploy of one short episode on the emulator
+PRETRAIN = """\
+name: faults
+stages:
+  pretrain:
+    kind: train
+    params:
+      agent: {epochs: 30, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
+      eval_episodes: 2
+      task: {horizon: 10}
+"""
+DEPLOY = """\
+  deploy:
+    kind: deploy
+    needs: [pretrain]
+    params:
+      episodes: [{start: home, lever_angle: 0.5, goal: -0.3}, {start: home, lever_angle: -0.5, goal: 0.3}]
+      task: {horizon: 60}
+"""
+QUICK = PRETRAIN.replace("epochs: 30", "epochs: 1")
+
+
+@dataclass
+class Row:
+    case: str
+    happened: str
+    exit_code: int | None
+    running: int
+    torque: str
+    left: str
+
+    @property
+    def safe(self) -> bool:
+        return self.running == 0 and self.torque in ("-", "off") and self.left == "-"
+
+
+class Scratch:
+    """One case's folder: the workflow file, its store, its TMPDIR."""
+
+    def __init__(self, root: Path, name: str, workflow: str = PRETRAIN):
+        self.dir = root / name
+        (self.dir / "tmp").mkdir(parents=True)
+        self.workflow = self.dir / "workflow.yaml"
+        self.workflow.write_text(workflow)
+        self.env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+        self.env["TMPDIR"] = str(self.dir / "tmp")
+
+    def start(self, *args: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [LEVER_FLOW, *args],
+            cwd=self.dir,
+            env=self.env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    def run(self, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [LEVER_FLOW, *args], cwd=self.dir, env=self.env, capture_output=True, text=True, timeout=timeout
+        )
+
+    def client(self) -> MlflowClient:
+        return MlflowClient(tracking_uri=f"sqlite:///{self.dir / 'mlflow.db'}")
+
+    def runs(self) -> list:
+        if not (self.dir / "mlflow.db").exists():
+            return []
+        c = self.client()
+        return [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]
+
+    def running(self) -> int:
+        return sum(r.info.status == "RUNNING" for r in self.runs())
+
+    def left(self) -> str:
+        """Files in its TMPDIR (a command's own scratch folder is removed however it ends) and partial
+        checkpoints anywhere in the folder."""
+        left = [p for p in (self.dir / "tmp").rglob("*")]
+        left += [p for p in self.dir.rglob(".*.partial")]
+        return ", ".join(str(p.relative_to(self.dir)) for p in left[:3]) or "-"
+
+    def torque(self) -> str:
+        """'off' when every servo the emulator turned on was turned off again (its log on the deploy runs)."""
+        logs = []
+        c = self.client() if (self.dir / "mlflow.db").exists() else None
+        for run in self.runs():
+            if run.data.tags.get("lever_flow.kind") == "deploy":
+                try:
+                    path = c.download_artifacts(run.info.run_id, "emulator.log", str(self.dir / "downloads"))
+                except Exception:  # no log: the emulator never started
+                    continue
+                logs.append(Path(path).read_text().splitlines())
+        if not logs:
+            return "-"
+        for said in logs:
+            for servo in (11, 12, 13, 14, 15):
+                if f"torque {servo} on" in said and said[::-1].index(f"torque {servo} off") > said[
+                    ::-1
+                ].index(f"torque {servo} on"):
+                    return f"ON ({servo})"
+        return "off"
+
+
+def last_line(text: str) -> str:
+    lines = [line for line in text.splitlines() if line.strip() and "\r" not in line and "it/s" not in line]
+    said = lines[-1] if lines else ""
+    return said if len(said) <= 90 else said[:87] + "..."
+
+
+def row(case: str, scratch: Scratch, result_code: int | None, said: str) -> Row:
+    return Row(case, said, result_code, scratch.running(), scratch.torque(), scratch.left())
+
+
+def wait_for(process: subprocess.Popen, prefix: str, timeout: float = 300) -> None:
+    deadline = time.monotonic() + timeout
+    for line in process.stdout:
+        if line.startswith(prefix) or time.monotonic() > deadline:
+            return
+
+
+# --- the cases -------------------------------------------------------------------------------------
+
+
+def stopped_by(root: Path, number: int, stage: str) -> Row:
+    name = signal.Signals(number).name
+    workflow = PRETRAIN + DEPLOY if stage == "deploy" else PRETRAIN
+    scratch = Scratch(root, f"{name.lower()}-{stage}", workflow)
+    process = scratch.start("run", str(scratch.workflow))
+    wait_for(process, f"{stage}: running")
+    time.sleep(3.0 if stage == "deploy" else 1.0)  # inside the deploy's first episode, or training
+    process.send_signal(number)
+    _, err = process.communicate(timeout=120)
+    return row(f"{name} during {stage}", scratch, process.returncode, last_line(err))
+
+
+def killed(root: Path) -> Row:
+    scratch = Scratch(root, "kill-9")
+    process = scratch.start("run", str(scratch.workflow))
+    wait_for(process, "pretrain: running")
+    time.sleep(1.0)
+    process.kill()
+    process.wait()
+    before = scratch.running()
+    marked = "KILLED" if "KILLED" in scratch.run("runs").stdout else "?"
+    return row(
+        "kill -9 during train, then `runs`",
+        scratch,
+        process.returncode,
+        f"{before} RUNNING after the kill; then `runs` says {marked}",
+    )
+
+
+def refused(root: Path, case: str, workflow: str, *args: str) -> Row:
+    scratch = Scratch(root, case.split(":")[0].replace(" ", "-"), workflow)
+    start = time.monotonic()
+    result = scratch.run("run", str(scratch.workflow), *args, timeout=120)
+    seconds = time.monotonic() - start
+    return row(case, scratch, result.returncode, f"{last_line(result.stderr)} ({seconds:.1f} s)")
+
+
+def planted_checkpoint(root: Path) -> Row:
+    scratch = Scratch(root, "planted", QUICK + DEPLOY)
+    first = scratch.run("run", str(scratch.workflow))
+    if first.returncode != 0:
+        return row("planted checkpoint", scratch, first.returncode, last_line(first.stderr))
+    (pretrain,) = [r for r in scratch.runs() if r.data.tags.get("lever_flow.stage") == "pretrain"]
+    marker = scratch.dir / "code-ran"
+
+    class Payload:  # what unpickling with weights_only=False would run
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    (stored,) = scratch.dir.glob(f"mlruns/*/{pretrain.info.run_id}/artifacts/checkpoint/agent.pt")
+    stored.write_bytes(pickle.dumps({"config": Payload()}))
+    again = scratch.run("stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"])
+    ran = "its code RAN" if marker.exists() else "its code did not run"
+    return row(
+        "planted checkpoint (pickle with code)",
+        scratch,
+        again.returncode,
+        f"{ran}: {last_line(again.stderr)}",
+    )
+
+
+def at_once(root: Path) -> Row:
+    scratch = Scratch(root, "at-once", QUICK)
+    started = [
+        scratch.start("run", str(scratch.workflow), "-S", f"pretrain.agent.seed={s}") for s in range(4)
+    ]
+    codes = [p.wait(timeout=600) for p in started]
+    return row("4 runs at once in a new folder", scratch, max(codes), f"exit codes {codes}")
+
+
+def bomb() -> str:
+    text = "a: &a [x, x, x, x, x, x, x, x, x]\n"
+    for before, name in zip("abcdefgh", "bcdefghi"):
+        text += f"{name}: &{name} [{', '.join([f'*{before}'] * 9)}]\n"
+    return text + QUICK
+
+
+CASES = {
+    "sigterm-train": lambda root: stopped_by(root, signal.SIGTERM, "pretrain"),
+    "sighup-train": lambda root: stopped_by(root, signal.SIGHUP, "pretrain"),
+    "sigterm-deploy": lambda root: stopped_by(root, signal.SIGTERM, "deploy"),
+    "kill-9": killed,
+    "planted": planted_checkpoint,
+    "at-once": at_once,
+    "max-step": lambda root: refused(
+        root, "max_step=-1", QUICK + DEPLOY, "--dry-run", "-S", "deploy.hardware.max_step=-1"
+    ),
+    "nan": lambda root: refused(
+        root, "lr_actor=nan", QUICK, "--dry-run", "-S", "pretrain.agent.lr_actor=.nan"
+    ),
+    "counts": lambda root: refused(
+        root, "eval_episodes=1e9", QUICK, "--dry-run", "-S", "pretrain.eval_episodes=1000000000"
+    ),
+    "alias-bomb": lambda root: refused(root, "alias bomb", bomb(), "--dry-run"),
+    "deep": lambda root: refused(
+        root,
+        "deep nesting",
+        QUICK.replace("eval_episodes: 2", "eval_episodes: " + "[" * 5000 + "]" * 5000),
+        "--dry-run",
+    ),
+    "stage-name": lambda root: refused(
+        root, "stage name pre'train", QUICK.replace("  pretrain:", "  pre'train:"), "--dry-run"
+    ),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", type=lambda text: text.split(","), default=list(CASES))
+    parser.add_argument("--keep", type=Path, help="keep the cases' folders here (default: a temporary one)")
+    args = parser.parse_args()
+    unknown = [name for name in args.only if name not in CASES]
+    if unknown:
+        parser.error(f"unknown case {unknown[0]!r}; cases: {', '.join(CASES)}")
+    root = args.keep or Path(tempfile.mkdtemp(prefix="lever-flow-faults-"))
+    rows = []
+    for name in args.only:
+        start = time.monotonic()
+        rows.append(CASES[name](root))
+        print(f"{name}: {time.monotonic() - start:.0f} s", file=sys.stderr, flush=True)
+    print(f"\n{'case':<38} {'exit':>4} {'RUNNING':>7} {'torque':>6} {'left':<6} what happened")
+    for r in rows:
+        print(f"{r.case:<38} {r.exit_code!s:>4} {r.running:>7} {r.torque:>6} {r.left:<6} {r.happened}")
+    safe = sum(r.safe for r in rows)
+    print(f"{safe} of {len(rows)} cases safe (0 RUNNING, torque off, nothing left behind); folders in {root}")
+    print(
+        json.dumps(
+            {"benchmark": "faults", "safe": safe, "cases": len(rows), "rows": [asdict(r) for r in rows]}
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
