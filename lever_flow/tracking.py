@@ -5,6 +5,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
+import logging
 import os
 import subprocess
 import urllib.error
@@ -86,10 +87,14 @@ def _open_sqlite_store(uri: str) -> None:
     folder = Path(uri.removeprefix("sqlite:///")).resolve().parent
     folder.mkdir(parents=True, exist_ok=True)
     descriptor = os.open(folder, os.O_RDONLY)
+    creating = logging.getLogger("mlflow.store.db.utils")  # "Creating initial MLflow database tables..."
+    level = creating.level
     try:
         fcntl.flock(descriptor, fcntl.LOCK_EX)
+        creating.setLevel(logging.WARNING)  # a command's output is its own: one line when it fails
         mlflow.MlflowClient(uri).search_experiments(max_results=1)
     finally:
+        creating.setLevel(level)
         os.close(descriptor)  # and with it the lock
 
 

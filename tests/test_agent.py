@@ -12,7 +12,6 @@ from tensordict import TensorDict
 
 from lever_flow.agent import exploration
 from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.loss import action_l2
 from lever_flow.agent.normalizer import Normalizer
 from lever_flow.agent.train import Agent, evaluate, make_agent, train
 
@@ -114,11 +113,11 @@ def test_loss_clips_the_target_and_penalises_large_actions(algorithm):
     _, info = value_loss(_batch(agent, reward=-1000.0))
     assert info["target_value"].min().item() == pytest.approx(-50.0)
     with_penalty, _ = actor_loss(_batch(agent))
-    agent.loss.action_l2 = 0.0
+    agent.loss.action_l2 = (0.0, 0.0)
     without, _ = actor_loss(_batch(agent))
     actions = agent.actor(_batch(agent)["observation"], _batch(agent)["desired_goal"])
     assert (with_penalty - without).item() == pytest.approx(actions.square().mean().item(), rel=1e-4)
-    agent.loss.action_l2 = action_l2(dataclasses.replace(agent.config, gripper_action_l2=0.0), 2)
+    agent.loss.action_l2 = (1.0, 0.0)  # gripper_action_l2=0
     joints_only, _ = actor_loss(_batch(agent))  # the gripper command's sign is all that acts
     penalty = actions[:, :1].square().sum(-1).mean().item() / 2  # the point env: x, and 'gripper' y
     assert (joints_only - without).item() == pytest.approx(penalty, rel=1e-4)

@@ -117,6 +117,13 @@ def test_a_checkpoint_path_that_cannot_be_written_is_refused_before_training(tmp
     assert "epoch" not in result.stdout and "Traceback" not in result.stderr
 
 
+def as_in_a_terminal() -> None:
+    """The child's Ctrl-C and SIGHUP as in a terminal, also when the suite runs in the background or under
+    nohup (which start them ignored, and a command keeps a signal it was started ignoring)."""
+    for number in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(number, signal.SIG_DFL)
+
+
 STOPS = [  # what stops a command: Ctrl-C, `timeout`/systemd/`docker stop`, a closed terminal; exit code
     (signal.SIGINT, 130, "interrupted"),
     (signal.SIGTERM, 143, "stopped by SIGTERM"),
@@ -134,7 +141,7 @@ def test_a_stopped_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's Ctrl-C
+        preexec_fn=as_in_a_terminal,
     )
     deadline = time.monotonic() + 120
     while not path.exists() and time.monotonic() < deadline and train.poll() is None:
@@ -319,7 +326,7 @@ def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's Ctrl-C
+        preexec_fn=as_in_a_terminal,
     )
     for line in workflow.stdout:  # pretrain done, finetune started
         if line.startswith("finetune: running"):
@@ -347,13 +354,13 @@ def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path,
     assert c.get_run(run_id).info.status == "FINISHED"
 
 
-def start_two_trains(tmp_path: Path) -> tuple[subprocess.Popen, str, str]:
+def start_two_trains(tmp_path: Path, text: str = TWO_TRAINS) -> tuple[subprocess.Popen, str, str, str]:
     """``lever-flow run`` of TWO_TRAINS in the background, once its finetune stage runs: the process, the
     workflow file, the workflow run's id and the finetune stage's."""
     from mlflow.tracking import MlflowClient
 
     clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
-    workflow_file = tiny(tmp_path, TWO_TRAINS)
+    workflow_file = tiny(tmp_path, text)
     workflow = subprocess.Popen(
         [str(BIN / "lever-flow"), "run", workflow_file],
         cwd=tmp_path,
@@ -409,7 +416,10 @@ def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
 
 
 def test_resume_refuses_a_workflow_run_that_is_still_running(tmp_path):
-    workflow, workflow_file, run_id, _ = start_two_trains(tmp_path)
+    # a finetune that outlasts the second command's start on a busy machine (it is killed at the end)
+    workflow, workflow_file, run_id, _ = start_two_trains(
+        tmp_path, TWO_TRAINS.replace("epochs: 20", "epochs: 5000")
+    )
     try:
         second = run_in(tmp_path, "run", workflow_file, "--resume", run_id)
     finally:

@@ -30,7 +30,7 @@ GREEDY = AgentConfig(
 @pytest.mark.parametrize(
     ("settings", "message"),
     [
-        ({"workers": 0, "backend": "multiprocess"}, "workers=0 must be at least 1"),
+        ({"workers": 0, "backend": "multiprocess"}, "workers=0 must be 1 to 256"),
         ({"backend": "threads"}, "backend='threads' is not one of local, multiprocess, ray, background"),
         ({"workers": 2}, "workers=2 needs backend multiprocess or ray"),
         ({"workers": 2, "backend": "background"}, "workers=2: backend background has one worker process"),

@@ -430,7 +430,7 @@ TRAIN = "  t:\n    kind: train\n    needs: [d]\n"
         (
             BAD + "    params:\n      demonstrations: {episodes: 0}\n",
             [],
-            ":6: stages.d.params.demonstrations: episodes=0 must be at least 1",
+            ":6: stages.d.params.demonstrations: episodes=0 must be 1 to 100,000",
         ),
         (BAD, ["d.demonstrations.episodes=0"], "bad.yaml -S d.demonstrations.episodes=0: stages.d.params."),
         (
@@ -446,7 +446,7 @@ TRAIN = "  t:\n    kind: train\n    needs: [d]\n"
         (
             BAD + TRAIN + "    params:\n      agent: {demonstrations: {bc_weight: .inf}}\n",
             [],
-            "stages.t.params.agent.demonstrations: bc_weight=inf must be finite and not negative",
+            "stages.t.params.agent.demonstrations.bc_weight: Input should be a finite number",
         ),
         (
             "name: x\nstages:\n  a: {kind: train}\n  p: {kind: deploy, needs: [a]}\n"

@@ -11,7 +11,6 @@ import numpy as np
 import pydantic
 import pytest
 import torch
-import yaml
 from mlflow.entities import RunStatus
 from mlflow.tracking import MlflowClient
 
@@ -24,7 +23,7 @@ from lever_flow.episodes import run_episode
 from lever_flow.explain_rerun import entity_path
 from lever_flow.review import DEPLOY_EPISODES_DIR, RERUN_APP_ID, log_episodes, recording_id
 from lever_flow.workflow import engine, kinds
-from lever_flow.workflow.loader import WorkflowError
+from lever_flow.workflow.loader import WorkflowError, dump_workflow
 from lever_flow.workflow.schema import ExplainParams
 
 HORIZON = 20  # short episodes keep DeepExplainer (one backward per step and action) quick
@@ -158,7 +157,7 @@ def store(tmp_path_factory):
             mlflow.log_artifact(str(root / "agent.pt"), "checkpoint")
         workflow_tags = {tracking.tag("workflow"): WORKFLOW["name"]}
         with mlflow.start_run(experiment_id=experiment, tags=workflow_tags) as parent:
-            mlflow.log_text(yaml.safe_dump(WORKFLOW), engine.WORKFLOW_ARTEFACT)
+            mlflow.log_text(dump_workflow(WORKFLOW), engine.WORKFLOW_ARTEFACT)
             deploy_tags = {tracking.tag("stage"): "deploy", tracking.tag("policy_from"): train.info.run_id}
             with mlflow.start_run(experiment_id=experiment, nested=True, tags=deploy_tags) as deploy:
                 log_episodes(records, DEPLOY_EPISODES_DIR)

@@ -643,8 +643,8 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, workflow):
 
 def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_cycles():
     # the paper's table everywhere (AgentConfig's defaults); the budget read as the HER reference code's
-    # cycles of 2 episodes (30 an epoch) at 20 updates a cycle, as benchmarks/learning.py's
-    # cycles30_updates20 measures it; its fine-tune changes only what the paper (and our replay share) says
+    # cycles of 2 episodes (30 an epoch) at its 40 updates a cycle, as benchmarks/learning.py's cycles30
+    # measures it; its fine-tune (20 updates a cycle) changes only what the paper (and our replay share) says
     import dataclasses
 
     from envs.task import TaskConfig
@@ -653,7 +653,7 @@ def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_c
 
     paper = load_workflow(ROOT / "workflows" / "paper.yaml")
     pretrain, finetune = paper.stage_params("pretrain"), paper.stage_params("finetune")
-    budget = {"episodes_per_epoch": 60, "updates_per_cycle": 20}
+    budget = {"episodes_per_epoch": 60}  # at the reference code's 40 updates a cycle, the default
     assert (pretrain.backend, pretrain.task) == ("pybullet", TaskConfig())
     assert pretrain.agent == AgentConfig(**budget)
     assert pretrain.collector == CollectorConfig()
@@ -666,6 +666,7 @@ def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_c
     assert changed == {
         "epochs": 10,
         **budget,
+        "updates_per_cycle": 20,
         "lr_actor": 8e-4,
         "lr_critic": 8e-4,
         "upstream_replay_share": 0.5,
@@ -803,6 +804,7 @@ def test_ui_serves_the_mlflow_ui_on_the_current_store_and_leaves_no_worker_when_
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL),  # as a terminal's, also under nohup
     )
     try:
         wait_until_healthy(f"http://127.0.0.1:{port}", server, timeout=60)

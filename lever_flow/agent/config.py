@@ -109,7 +109,7 @@ class AgentConfig:
             if getattr(self, name) > most:
                 value = getattr(self, name)
                 raise ValueError(f"{name}={value} is more than {most:,} (a bound against typos)")
-        if not self.hidden_sizes or not all(1 <= size <= 4096 for size in self.hidden_sizes):
+        if not all(1 <= size <= 4096 for size in self.hidden_sizes):  # none: a linear network
             raise ValueError(f"hidden_sizes={self.hidden_sizes} must be 1 to 4096 units per layer")
         for name in ("action_l2", "gripper_action_l2"):
             if not (getattr(self, name) >= 0.0 and math.isfinite(getattr(self, name))):

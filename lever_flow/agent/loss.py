@@ -36,10 +36,12 @@ def q_filtered_cloning(
     return loss, {"bc_loss": loss.detach(), "bc_filter_rate": passed.sum() / rows}
 
 
-def action_l2(config: AgentConfig, action_size: int) -> torch.Tensor:
-    """Per action dimension, the weight of the actor's squared action: ``gripper_action_l2`` on the last (the
-    gripper's command, in the lever task as in Fetch's), ``action_l2`` on the others."""
-    return torch.tensor([config.action_l2] * (action_size - 1) + [config.gripper_action_l2])
+def action_penalty(action: torch.Tensor, l2: tuple[float, float]) -> torch.Tensor:
+    """mean(w a^2) over the batch and the action's dimensions, w = ``l2``'s second weight on the last
+    dimension (the gripper's command, in the lever task as in Fetch's) and its first on the others."""
+    joints, gripper = l2
+    weights = torch.tensor([joints] * (action.shape[-1] - 1) + [gripper], dtype=action.dtype)
+    return (weights * action.square()).mean()
 
 
 class ClippedTD0Estimator(TD0Estimator):
@@ -91,7 +93,7 @@ class HERDDPGLoss(DDPGLoss):
     def __init__(self, actor: TensorDictModule, critic: TensorDictModule, config: AgentConfig):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
         _clipped_estimator(self, self.actor_critic, config)
-        self.action_l2 = action_l2(config, actor.module.action_size)
+        self.action_l2 = (config.action_l2, config.gripper_action_l2)
         self.bc_weight = config.demonstrations.bc_weight
         # held in a tuple so that they are not registered: their parameters are the loss's target buffers.
         # TorchRL warns when target parameters are read before a ``SoftUpdate`` is made for this loss; the
@@ -139,7 +141,7 @@ class HERDDPGLoss(DDPGLoss):
             q = critic(observation, goal, action).squeeze(-1)
         finally:
             critic.requires_grad_(True)
-        loss = -q.mean() + (self.action_l2 * action.square()).mean()
+        loss = -q.mean() + action_penalty(action, self.action_l2)
         if demonstration_value is None:
             return loss, {}
         cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q.detach())
@@ -177,7 +179,7 @@ class HERTD3Loss(TD3Loss):
             loss_function="l2",
         )
         _clipped_estimator(self, None, config)
-        self.action_l2 = action_l2(config, actor.module.action_size)
+        self.action_l2 = (config.action_l2, config.gripper_action_l2)
         self.bc_weight = config.demonstrations.bc_weight
 
     def actor_loss(
@@ -193,7 +195,7 @@ class HERTD3Loss(TD3Loss):
         )
         q = self._vmap_qvalue_network00(critic_input, self._cached_detach_qvalue_network_params)
         q_first = q.get(self.tensor_keys.state_action_value)[0].squeeze(-1)  # TD3: the first critic
-        loss = -q_first.mean() + (self.action_l2 * action.square()).mean()
+        loss = -q_first.mean() + action_penalty(action, self.action_l2)
         if demonstration_value is None:
             return loss, {}
         cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q_first.detach())

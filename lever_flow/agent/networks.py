@@ -32,7 +32,6 @@ class Actor(nn.Module):
 
     def __init__(self, observation_size: int, goal_size: int, action_size: int, hidden: tuple[int, ...]):
         super().__init__()
-        self.action_size = action_size
         self.net = mlp(observation_size + goal_size, action_size, hidden)
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

@@ -10,13 +10,12 @@ from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
 
 import mlflow
-import yaml
 from mlflow.entities import RunStatus
 
 from lever_flow import owners, stopping, tracking
 from lever_flow.tracking import ERROR_TAG
 from lever_flow.workflow.kinds import KINDS, StageRunner, Upstream
-from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError
+from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError, dump_workflow
 
 WORKFLOW_ARTEFACT = "workflow.yaml"  # the resolved workflow, logged on the workflow run
 
@@ -198,7 +197,7 @@ def run_workflow(
     current = None  # the stage running
     try:
         if resume_run_id is None:
-            mlflow.log_text(yaml.safe_dump(loaded.document, sort_keys=False), WORKFLOW_ARTEFACT)
+            mlflow.log_text(dump_workflow(loaded.document), WORKFLOW_ARTEFACT)
         for name in order:
             stage = workflow.stages[name]
             params = loaded.stage_params(name)

@@ -74,6 +74,18 @@ class _Loader(yaml.SafeLoader):
         return super().construct_mapping(node, deep)
 
 
+class _Dumper(yaml.SafeDumper):
+    """Safe YAML out with every value written where it is used: the loader refuses aliases."""
+
+    def ignore_aliases(self, data) -> bool:
+        return True
+
+
+def dump_workflow(document: dict) -> str:
+    """A resolved workflow document as YAML that ``load_workflow`` reads back (no aliases)."""
+    return yaml.dump(document, Dumper=_Dumper, sort_keys=False)
+
+
 def _lines(node: yaml.Node, key: Key = (), out: dict[Key, int] | None = None) -> dict[Key, int]:
     """Line (1-based) of every mapping key in a composed YAML document."""
     out = {} if out is None else out
