@@ -76,8 +76,9 @@ class Scratch:
         self.env["TMPDIR"] = str(self.dir / "tmp")
 
     def start(self, *args: str) -> subprocess.Popen:
-        return subprocess.Popen(
+        return subprocess.Popen(  # Ctrl-C and SIGHUP as a terminal has them, also when this runs under nohup
             [LEVER_FLOW, *args],
+            preexec_fn=lambda: [signal.signal(n, signal.SIG_DFL) for n in (signal.SIGINT, signal.SIGHUP)],
             cwd=self.dir,
             env=self.env,
             stdout=subprocess.PIPE,
@@ -132,7 +133,9 @@ class Scratch:
 
 
 def last_line(text: str) -> str:
-    lines = [line for line in text.splitlines() if line.strip() and "\r" not in line and "it/s" not in line]
+    # what follows a progress bar's last segment on its line, and no bar or download line itself
+    said_lines = [line.rsplit("]", 1)[-1] if "%|" in line else line for line in text.splitlines()]
+    lines = [line for line in said_lines if line.strip() and "it/s" not in line]
     said = lines[-1] if lines else ""
     return said if len(said) <= 90 else said[:87] + "..."
 

@@ -7,9 +7,11 @@ are removed however it ends."""
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import signal
 import tempfile
+from pathlib import Path
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _received = signal.SIGINT  # what a KeyboardInterrupt stands for when no handler saw a signal
@@ -43,11 +45,29 @@ def name() -> str:
     return "interrupted" if _received == signal.SIGINT else f"stopped by {_received.name}"
 
 
+SCRATCH_PREFIX = "lever-flow-"
+
+
+def _remove_left_behind() -> None:
+    """The scratch folders of commands that were killed (kill -9 removes nothing): those whose PID is gone."""
+    for folder in Path(tempfile.gettempdir()).glob(f"{SCRATCH_PREFIX}*-*"):
+        pid = folder.name.removeprefix(SCRATCH_PREFIX).split("-")[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(folder, ignore_errors=True)
+        except PermissionError:  # another user's, alive
+            pass
+
+
 @contextlib.contextmanager
 def scratch_directory():
     """Every temporary folder the command makes (its own and its libraries'), in one folder removed however
     the command ends: a stop signal can land between a folder's creation and the code that would remove it."""
-    scratch = tempfile.mkdtemp(prefix="lever-flow-")
+    _remove_left_behind()
+    scratch = tempfile.mkdtemp(prefix=f"{SCRATCH_PREFIX}{os.getpid()}-")
     tempfile.tempdir = scratch  # this process only: children keep $TMPDIR (Ray's socket paths are short)
     try:
         yield scratch

@@ -535,3 +535,18 @@ def test_a_damaged_upstream_checkpoint_is_one_line_naming_the_run(tmp_path):
     assert again.returncode == 2 and len(said) == 1, again.stderr[-2000:]
     assert f"the checkpoint of train run {pretrain.info.run_id}: " in said[0], said
     assert "not a lever-flow checkpoint" in said[0]
+
+
+def test_a_killed_commands_scratch_folder_is_removed_by_the_next_command(tmp_path, monkeypatch):
+    import tempfile
+
+    from lever_flow import stopping
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    dead = tmp_path / "lever-flow-999999999-abcd"  # no such PID: its command was killed (kill -9)
+    alive = tmp_path / f"lever-flow-{os.getpid()}-efgh"  # a command still running
+    for folder in (dead, alive):
+        (folder / "tmpcheckpoint").mkdir(parents=True)
+    with stopping.scratch_directory() as scratch:
+        assert Path(scratch).parent == tmp_path
+    assert not dead.exists() and alive.exists() and not Path(scratch).exists()
