@@ -289,17 +289,23 @@ CTRL_C_SCRIPT = textwrap.dedent(
 )
 
 
+def deploying(emulator: EmulatorProcess) -> subprocess.Popen:
+    """CTRL_C_SCRIPT's deploy on ``emulator`` in a process of its own, once it is inside its episode."""
+    c = emulator.config
+    deploy = subprocess.Popen(
+        [sys.executable, "-c", CTRL_C_SCRIPT, c.dynamixel_port, c.lever_port],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert deploy.stdout.readline().strip() == "running"
+    time.sleep(1.5)  # the reset takes about a second: this is inside the episode
+    return deploy
+
+
 def test_ctrl_c_during_an_episode_leaves_the_torque_off():
     with EmulatorProcess(CONFIG) as emulator:
-        c = emulator.config
-        deploy = subprocess.Popen(
-            [sys.executable, "-c", CTRL_C_SCRIPT, c.dynamixel_port, c.lever_port],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        assert deploy.stdout.readline().strip() == "running"
-        time.sleep(1.5)  # the reset takes about a second: this is inside the episode
+        deploy = deploying(emulator)
         deploy.send_signal(signal.SIGINT)
         _, stderr = deploy.communicate(timeout=30)
         assert deploy.returncode != 0 and "KeyboardInterrupt" in stderr
@@ -481,14 +487,7 @@ def test_the_servos_stop_by_themselves_when_the_deploying_process_is_killed():
     # servo after CONFIG.bus_watchdog s without an instruction and makes its goal read-only
     with EmulatorProcess(CONFIG) as emulator:
         c = emulator.config
-        deploy = subprocess.Popen(
-            [sys.executable, "-c", CTRL_C_SCRIPT, c.dynamixel_port, c.lever_port],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
-        assert deploy.stdout.readline().strip() == "running"
-        time.sleep(1.5)  # inside the episode
+        deploy = deploying(emulator)
         deploy.kill()
         killed_at = time.monotonic()
         deploy.wait()

@@ -114,9 +114,10 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             raise WorkflowError(str(error)) from None
         agent = result.agent
         # with the replay: the checkpoint resumes exactly, and a fine-tune downstream draws on its episodes
-        # (upstream_replay_share)
-        agent.save(path, include_replay=True)
-        mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
+        # (upstream_replay_share); log_epoch logged it already unless no epoch was left to train
+        if not result.history:
+            agent.save(path, include_replay=True)
+            mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
         log_policy(agent)
     policy = agent.state_policy()
     with contextlib.closing(make_env()) as env:
