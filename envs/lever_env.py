@@ -56,6 +56,8 @@ class LeverEnv(gym.Env):
         episode = self.episode = task.sample_episode(self.np_random, self.config, options)
         self.dynamics = sample_dynamics(self.np_random, self.config.randomization)
         arm, gripper = task.initial_joints(episode)
+        if episode.start == "home":
+            arm = arm + np.array([0.0, *self.dynamics.home_pose_offset])
         self.sim.reset(
             episode.lever_position, episode.heading, episode.lever_angle, arm, gripper, self.dynamics
         )

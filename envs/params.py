@@ -108,6 +108,9 @@ GRIPPER_JOINT_NAMES = ("gripper_left_joint", "gripper_right_joint")
 END_EFFECTOR_LINK = "end_effector_link"
 
 HOME = (0.0, -1.0, 0.7, 0.3)  # ROBOTIS's named home pose, rad
+# rad (ours): the arm's reset has reached a start pose when every arm joint is this close to it, so a deploy's
+# episode starts up to this far off (the joints sag under gravity too)
+START_POSE_TOLERANCE = 0.03
 GRIPPER_OPEN = 0.019  # m, finger joint position
 GRIPPER_CLOSED = -0.010
 

@@ -7,9 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.params import LEVER_DAMPING, LEVER_FRICTION, LEVER_LENGTH
+from envs.params import LEVER_DAMPING, LEVER_FRICTION, LEVER_LENGTH, START_POSE_TOLERANCE
 
 Range = tuple[float, float]
+MAX_HOME_POSE_ERROR = 0.2  # rad: beyond it a "home" start is another pose
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,10 @@ class DynamicsRandomization:
     # record of the pending action, so a delayed episode is only partly observable, and fine-tuning under
     # a 0.5 chance of delay lost most of what the pretrained policy could do (benchmarks/transfer.py)
     action_delay_probability: float = 0.0
+    # rad: each of joints 2-4 of a home start off by up to this (uniform), as a deploy's episode starts: the
+    # arm's reset stops within START_POSE_TOLERANCE of the pose. A policy trained from the exact pose alone
+    # failed the paper's far-lever episode from poses a few mrad off (benchmarks/deploy_gap.py)
+    home_pose_error: float = START_POSE_TOLERANCE
 
     def __post_init__(self):
         for name in (
@@ -43,6 +48,11 @@ class DynamicsRandomization:
             low, high = getattr(self, name)
             if not 0 <= low <= high:
                 raise ValueError(f"randomization {name}=({low}, {high}) must satisfy 0 <= low <= high")
+        if not 0 <= self.home_pose_error <= MAX_HOME_POSE_ERROR:
+            raise ValueError(
+                f"randomization home_pose_error={self.home_pose_error} is not in "
+                f"[0, {MAX_HOME_POSE_ERROR}] rad"
+            )
         if not 0 <= self.action_delay_probability <= 1:
             raise ValueError(
                 f"randomization action_delay_probability={self.action_delay_probability} is not in [0, 1]"
@@ -60,10 +70,11 @@ class Dynamics:
     actuator_gain_scale: float = 1.0
     observation_noise: float = 0.0
     action_delay: int = 0  # steps
+    home_pose_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad added to a home start's joints 2-4
 
     @property
     def changes_physics(self) -> bool:
-        """Whether a back-end has to vary its model (noise and delay are applied by the env)."""
+        """Whether a back-end has to vary its model (the env applies noise, delay and the home pose)."""
         nominal = Dynamics()
         return any(getattr(self, f) != getattr(nominal, f) for f in _PHYSICAL)
 
@@ -83,4 +94,5 @@ def sample_dynamics(rng: np.random.Generator, ranges: DynamicsRandomization) -> 
         actuator_gain_scale=float(rng.uniform(*ranges.actuator_gain_scale)),
         observation_noise=float(rng.uniform(*ranges.observation_noise)),
         action_delay=int(rng.random() < ranges.action_delay_probability),
+        home_pose_offset=tuple(float(x) for x in rng.uniform(-1, 1, 3) * ranges.home_pose_error),
     )

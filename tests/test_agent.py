@@ -1,7 +1,10 @@
 """The DDPG + HER agent: its pieces behave as the paper's, it learns a tiny goal env in seconds, its
 policy artefact exports, and a checkpoint resumes training exactly."""
 
+import contextlib
 import dataclasses
+import resource
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -253,15 +256,41 @@ def test_a_save_interrupted_while_writing_leaves_the_previous_checkpoint(tmp_pat
     agent.save(tmp_path / "agent.pt")
     agent.epoch = 7
 
-    def interrupted(state, path):
-        Path(path).write_bytes(b"half a checkpoint")
+    def interrupted(self, data):  # Ctrl-C with half the file written
+        with open(self, "wb") as file:
+            file.write(bytes(data)[: len(data) // 2])
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(torch, "save", interrupted)
+    monkeypatch.setattr(Path, "write_bytes", interrupted)
     with pytest.raises(KeyboardInterrupt):
         agent.save(tmp_path / "agent.pt")
+    monkeypatch.undo()
     assert Agent.load(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
     assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]  # and nothing half-written beside it
+
+
+@contextlib.contextmanager
+def files_limited_to(size: int):
+    """The kernel's own limit on file size (RLIMIT_FSIZE): writes past it fail as on a full disk."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past it fails instead of killing
+    resource.setrlimit(resource.RLIMIT_FSIZE, (size, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, previous)
+
+
+def test_a_checkpoint_that_does_not_fit_on_the_disk_is_an_os_error_naming_it(tmp_path):
+    agent = make_agent(PointGoalEnv(), TINY)
+    agent.save(tmp_path / "agent.pt")
+    agent.epoch = 7
+    with files_limited_to(1000), pytest.raises(OSError, match="cannot write the checkpoint") as raised:
+        agent.save(tmp_path / "agent.pt")
+    assert raised.value.filename == str(tmp_path / "agent.pt")
+    assert Agent.load(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
+    assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]
 
 
 def test_training_on_refuses_a_config_other_than_the_agents_beyond_epochs_and_threads(tmp_path):

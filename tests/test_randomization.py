@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.params import HOME, START_POSE_TOLERANCE
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.randomization import Dynamics, DynamicsRandomization
 from envs.task import TaskConfig
@@ -112,6 +113,29 @@ def test_observation_noise_is_on_what_the_policy_sees_not_on_the_reward():
     assert obs["achieved_goal"][0] == pytest.approx(state.lever_angle, abs=1e-6)
 
 
+def test_a_randomised_home_start_is_off_the_home_pose_within_the_resets_tolerance():
+    env = make(observation_noise=(0, 0))
+    offsets = []
+    for seed in range(30):
+        obs, _ = env.reset(seed=seed, options={"start": "home"})
+        joints = obs["observation"][:4]
+        assert joints[0] == pytest.approx(env.episode.heading, abs=1e-6)  # joint 1 still faces the lever
+        offsets.append(joints[1:] - np.array(HOME[1:]))
+    offsets = np.array(offsets)
+    assert np.all(np.abs(offsets) <= START_POSE_TOLERANCE + 1e-3)  # MuJoCo's reset settles ~1e-3 rad
+    assert np.abs(offsets).max() > START_POSE_TOLERANCE / 2 and len({tuple(o) for o in offsets}) == 30
+    exact = make(home_pose_error=0.0)
+    obs, _ = exact.reset(seed=0, options={"start": "home"})
+    assert obs["observation"][1:4] == pytest.approx(HOME[1:], abs=1e-3)
+
+
+def test_a_grasp_start_keeps_its_grasp_under_randomisation():
+    env, nominal = make(observation_noise=(0, 0)), LeverMuJoCoEnv()
+    for e in (env, nominal):
+        e.reset(seed=3, options={"start": "grasp"})
+    assert env.sim.state().joint_positions[:4] == pytest.approx(nominal.sim.state().joint_positions[:4])
+
+
 def test_pybullet_refuses_randomisation_clearly():
     with pytest.raises(ValueError, match="MuJoCo"):
         LeverPyBulletEnv(TaskConfig(randomization=ON))
@@ -122,3 +146,5 @@ def test_bad_ranges_are_refused():
         DynamicsRandomization(lever_friction=(0.1, 0.01))
     with pytest.raises(ValueError, match="action_delay_probability"):
         DynamicsRandomization(action_delay_probability=1.5)
+    with pytest.raises(ValueError, match="home_pose_error"):
+        DynamicsRandomization(home_pose_error=-0.01)

@@ -7,7 +7,7 @@
 name: demos
 description: >-
   demonstrate (PyBullet, 100 oracle episodes) -> pretrain (PyBullet, 10 x 30 episodes, with them) ->
-  finetune (MuJoCo, 600 episodes, as paper.yaml's) -> deploy -> explain
+  finetune (MuJoCo, 900 episodes, as paper.yaml's) -> deploy -> explain
 stages:
   demonstrate:
     kind: demonstrate
@@ -27,7 +27,7 @@ stages:
     params:
       backend: mujoco
       # half of every batch from the pretraining's replay (ours): the fine-tune keeps what PyBullet taught
-      agent: {epochs: 10, episodes_per_epoch: 60, updates_per_cycle: 20, lr_actor: 8.0e-4, lr_critic: 8.0e-4,
+      agent: {epochs: 15, episodes_per_epoch: 60, updates_per_cycle: 20, lr_actor: 8.0e-4, lr_critic: 8.0e-4,
               upstream_replay_share: 0.5}
       task: {randomization: {enabled: true}}
   deploy:

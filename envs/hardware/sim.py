@@ -14,12 +14,11 @@ from envs.hardware.errors import HardwareError
 from envs.hardware.robot import HardwareConfig, Robot, RobotState
 from envs.kinematics import forward_kinematics
 from envs.lever_env import LeverEnv
-from envs.params import GRIPPER_OPEN, HOME
+from envs.params import GRIPPER_OPEN, HOME, START_POSE_TOLERANCE
 from envs.randomization import Dynamics
 from envs.sim import SimState
 from envs.task import TaskConfig
 
-POSE_TOLERANCE = 0.03  # rad: the start pose is reached when every arm joint is this close
 POSE_TIMEOUT = 20.0  # s to reach a start pose before giving up
 GRIPPER_SETTLE = 0.3  # s for the gripper after the arm is in place
 EMULATED_PLACEMENT_TIMEOUT = 2.0  # s: the emulator places its lever at once
@@ -60,7 +59,7 @@ class HardwareSim:
         # sideways, and the arm stalls against the lever)
         facing = self._state.positions[0]
         self._move_to(np.array([facing, *HOME[1:]]), GRIPPER_OPEN, "home")
-        if abs(heading - facing) > POSE_TOLERANCE:
+        if abs(heading - facing) > START_POSE_TOLERANCE:
             self._move_to(np.array([heading, *HOME[1:]]), GRIPPER_OPEN, "home facing the lever")
         self._place_lever(lever_position, lever_angle)
         self._move_to(np.asarray(arm_joints, dtype=float), gripper, "the episode's start pose")
@@ -83,7 +82,7 @@ class HardwareSim:
         settled_at = None
         while True:
             error = arm - self._state.positions[:4]
-            if np.max(np.abs(error)) < POSE_TOLERANCE:
+            if np.max(np.abs(error)) < START_POSE_TOLERANCE:
                 settled_at = settled_at or time.monotonic()
                 if time.monotonic() - settled_at > GRIPPER_SETTLE:
                     return

@@ -5,6 +5,7 @@ deterministic test episodes. Library pieces are TorchRL's: ``Collector``, storag
 from __future__ import annotations
 
 import copy
+import io
 import logging
 import math
 import os
@@ -270,9 +271,14 @@ class Agent:
         """Write the checkpoint whole or not at all: a Ctrl-C while writing leaves the previous one."""
         path = Path(path)
         partial = path.with_name(f".{path.name}.partial")
+        # serialised in memory first: torch's own file writer reports a full disk as a cryptic RuntimeError
+        serialised = io.BytesIO()
+        torch.save(self.state_dict(include_replay), serialised)
         try:
-            torch.save(self.state_dict(include_replay), partial)
+            partial.write_bytes(serialised.getbuffer())
             os.replace(partial, path)
+        except OSError as error:
+            raise OSError(error.errno, f"cannot write the checkpoint: {error.strerror}", str(path)) from None
         finally:
             partial.unlink(missing_ok=True)
 

@@ -250,10 +250,13 @@ def run_workflow(
         _end_all(RunStatus.to_string(RunStatus.KILLED))
         raise Interrupted(parent.info.run_id, current) from None
     except BaseException as error:
-        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, error_line(error))
+        line = error_line(error)
+        if isinstance(error, OSError) and current is not None:  # a store or disk that is full, read-only...
+            line = f"stage {current}: {line}"
+        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, line)
         _end_all(RunStatus.to_string(RunStatus.FAILED))
-        if isinstance(error, WorkflowError):
-            raise StageFailed(str(error), parent.info.run_id, current) from None
+        if isinstance(error, (WorkflowError, OSError)):
+            raise StageFailed(line, parent.info.run_id, current) from None
         raise
     return parent.info.run_id
 
