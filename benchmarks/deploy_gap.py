@@ -14,7 +14,10 @@ Rows:
 - ``emulator``: the deploy stage's path (``hardware_env`` on ``lever-flow emulate``), ``--repeats`` times;
 - ``mujoco + sensors``: MuJoCo whose observation is quantised as the servos and the ADC quantise it;
 - ``mujoco + start pose``: MuJoCo started from the joints the emulator's arm stood at (its first state);
-- ``mujoco + both``.
+- ``mujoco + both``;
+- ``mujoco, start off N x``: MuJoCo started ``--start-draws`` times from home poses whose joints 2-4 are off
+  by up to the arm reset's tolerance (``START_POSE_TOLERANCE``, uniform), solved episodes of 5N: how far a
+  policy is from a knife edge that a few mrad of sag flips.
 
 Per episode: success, final error and the first step at which the lever has moved 0.02 rad (how long the
 policy took to get the handle moving); then the largest start-state difference to MuJoCo's, and a final JSON
@@ -34,6 +37,7 @@ from envs.hardware.lever_sensor import adc_to_angle, angle_to_adc
 from envs.hardware.robot import HardwareConfig
 from envs.hardware.sim import hardware_env
 from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.params import START_POSE_TOLERANCE
 from envs.task import PAPER_TEST_EPISODES, STATE_NAMES, TaskConfig
 from lever_flow.agent.train import Agent
 from lever_flow.episodes import EpisodeRecord, run_episode
@@ -118,6 +122,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agent", required=True, help="a train stage's checkpoint (checkpoint/agent.pt)")
     parser.add_argument("--repeats", type=int, default=3, help="deploys on the emulator")
+    parser.add_argument("--start-draws", type=int, default=20, help="MuJoCo runs from start poses off home")
     args = parser.parse_args()
     policy = Agent.load(args.agent).state_policy()
     task, hardware = TaskConfig(), HardwareConfig()
@@ -132,15 +137,27 @@ def main() -> None:
     rows["mujoco + sensors"] = describe(mujoco_episodes(policy, task, hardware, sensors=True))
     rows["mujoco + start pose"] = describe(mujoco_episodes(policy, task, hardware, start_joints=joints))
     rows["mujoco + both"] = describe(mujoco_episodes(policy, task, hardware, True, joints))
+    nominal_start = [r.states[0, :5].astype(float) for r in mujoco_episodes(policy, task, hardware)]
+    rng, draws = np.random.default_rng(0), []
+    for _ in range(args.start_draws):
+        off = [q + np.r_[0, rng.uniform(-1, 1, 3) * START_POSE_TOLERANCE, 0] for q in nominal_start]
+        draws.append(describe(mujoco_episodes(policy, task, hardware, start_joints=off)))
+    off_pose = {key: [value for draw in draws for value in draw[key]] for key in draws[0]}
 
     print(f"\n{'run':<22} {'solved':>6}  final error per episode            first move (step) per episode")
     for name, row in rows.items():
         errors = " ".join(f"{e:.3f}" for e in row["final_error"])
         moves = " ".join(f"{'-' if m is None else m:>3}" for m in row["first_move"])
         print(f"{name:<22} {sum(row['success']):>4}/5  {errors:<35} {moves}")
-    sim_start = [r.states[0] for r in mujoco_episodes(policy, task, hardware)]
+    solved = np.array(off_pose["success"]).reshape(args.start_draws, 5).sum(axis=0)
+    print(
+        f"{f'mujoco, start off {args.start_draws} x':<22} {solved.sum():>4}/{5 * args.start_draws}  "
+        f"solved per episode: {' '.join(map(str, solved))} of {args.start_draws} (home poses up to "
+        f"{START_POSE_TOLERANCE} rad off on joints 2-4)"
+    )
+    rows[f"mujoco, start off {args.start_draws} x"] = off_pose
     gaps = []
-    for i, (sim_state, emulated) in enumerate(zip(sim_start, joints)):
+    for i, (sim_state, emulated) in enumerate(zip(nominal_start, joints)):
         gap = np.abs(emulated[:4] - sim_state[:4])
         gaps.append(float(gap.max()))
         print(

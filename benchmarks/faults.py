@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import pickle
+import resource
 import signal
 import subprocess
 import sys
@@ -86,9 +87,17 @@ class Scratch:
             text=True,
         )
 
-    def run(self, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    def run(
+        self, *args: str, timeout: float = 600, wrapper: tuple[str, ...] = (), preexec_fn=None
+    ) -> subprocess.CompletedProcess:
         return subprocess.run(
-            [LEVER_FLOW, *args], cwd=self.dir, env=self.env, capture_output=True, text=True, timeout=timeout
+            [*wrapper, LEVER_FLOW, *args],
+            cwd=self.dir,
+            env=self.env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            preexec_fn=preexec_fn,
         )
 
     def client(self) -> MlflowClient:
@@ -224,6 +233,38 @@ def at_once(root: Path) -> Row:
     return row("4 runs at once in a new folder", scratch, max(codes), f"exit codes {codes}")
 
 
+def files_limited() -> None:
+    """The kernel's limit on file size (RLIMIT_FSIZE), 3 MB: writes past it fail as on a full disk, and
+    the store's database still fits."""
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead of killing
+    resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+
+def disk_full(root: Path) -> Row:
+    scratch = Scratch(root, "disk-full", QUICK)
+    result = scratch.run("run", str(scratch.workflow), preexec_fn=files_limited)
+    return row("a full disk (files capped at 3 MB)", scratch, result.returncode, last_line(result.stderr))
+
+
+# the artefact store (./mlruns) mounted read-only over itself, in a mount namespace of the command's own
+READ_ONLY_STORE = (
+    "unshare",
+    "--mount",
+    "sh",
+    "-c",
+    'mount --bind mlruns mlruns && mount -o remount,bind,ro mlruns && exec "$0" "$@"',
+)
+
+
+def store_read_only(root: Path) -> Row:
+    scratch = Scratch(root, "read-only-store", QUICK)
+    (scratch.dir / "mlruns").mkdir()
+    result = scratch.run("run", str(scratch.workflow), wrapper=READ_ONLY_STORE)
+    if "mount" in result.stderr and not scratch.runs():  # unshare or mount refused: not root
+        return row("read-only artefact store", scratch, None, "not measured: mounting needs root")
+    return row("read-only artefact store", scratch, result.returncode, last_line(result.stderr))
+
+
 def bomb() -> str:
     text = "a: &a [x, x, x, x, x, x, x, x, x]\n"
     for before, name in zip("abcdefgh", "bcdefghi"):
@@ -238,6 +279,8 @@ CASES = {
     "kill-9": killed,
     "planted": planted_checkpoint,
     "at-once": at_once,
+    "disk-full": disk_full,
+    "read-only-store": store_read_only,
     "max-step": lambda root: refused(
         root, "max_step=-1", QUICK + DEPLOY, "--dry-run", "-S", "deploy.hardware.max_step=-1"
     ),

@@ -1,6 +1,7 @@
 """Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
 
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -816,3 +817,36 @@ def test_ui_serves_the_mlflow_ui_on_the_current_store_and_leaves_no_worker_when_
     assert server.returncode == code
     assert (tmp_path / "mlflow.db").exists()
     assert [pid for pid, _, g in processes() if g == group] == []
+
+
+def on_a_full_disk() -> None:
+    """The kernel's limit on file size (RLIMIT_FSIZE), 3 MB: a checkpoint's write fails as on a full disk,
+    and the store's small files (its database) still fit."""
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead of killing
+    _, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, hard))
+
+
+def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_its_runs_failed(tmp_path):
+    workflow = tmp_path / "tiny.yaml"
+    workflow.write_text(
+        "name: tiny\nstages:\n  pretrain:\n    kind: train\n    params:\n"
+        "      agent: {epochs: 1, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1,\n"
+        "              batch_size: 16}\n"
+        "      eval_episodes: 2\n      task: {horizon: 10}\n"
+    )
+    result = subprocess.run(
+        [str(BIN / "lever-flow"), "run", str(workflow)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=clean_env(),
+        preexec_fn=on_a_full_disk,
+    )
+    lines = [line for line in result.stderr.splitlines() if line.strip() and "%|" not in line]
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: stage pretrain: OSError: [Errno 27] cannot write the checkpoint: ")
+    assert "--resume" in lines[0] and "Traceback" not in result.stderr
+    assert {r.info.status for r in runs_of(tmp_path)} == {"FAILED"}
+    assert not list(tmp_path.rglob(".*.partial"))

@@ -547,71 +547,73 @@ def train(
     bar = tqdm(total=epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
     last_success, collect_total, first_step = 0.0, 0.0, agent.env_steps  # for the progress bar
 
-    for _ in range(epochs):
-        epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
-        losses = []
-        for _ in range(config.cycles_per_epoch):
-            # 1. collect whole episodes with exploration; each cycle is seeded by the episode count (a
-            # prefetching collector, whose worker runs a cycle ahead, was seeded once)
-            t = time.perf_counter()
-            if not collection.prefetches:
-                collector.set_seed(config.seed + agent.episodes)
-            episodes = as_episodes(next(batches), agent.horizon)
-            agent.replay.extend(episodes)
-            agent.episodes += episodes.shape[0]
-            agent.env_steps += episodes.numel()
-            # 2. normaliser statistics from the new episodes, relabelled as training will see them
-            update_normalizers(agent, episodes, reward_fn)
-            collect_time += time.perf_counter() - t
-            # 3. gradient updates on relabelled batches, then the targets follow; neither replay nor
-            # normaliser changes during the updates, so the cycle's batches are drawn and normalised at once
-            t = time.perf_counter()
-            drawn = agent.sample(config.updates_per_cycle, config.batch_size)
-            for batch in drawn.unbind(0):
-                losses.append(agent.update(batch))
-            check_finite(losses[-1], agent)  # before a diverged policy collects or is saved
-            agent.target_updater.step()
-            update_time += time.perf_counter() - t
-            bar.update()
-            # a prefetching worker collects all epoch long
-            collected = time.perf_counter() - epoch_start if collection.prefetches else collect_time
-            steps_per_s = (agent.env_steps - first_step) / max(collect_total + collected, 1e-9)
-            bar.set_postfix(
-                epoch=agent.epoch + 1, success=f"{last_success:.2f}", steps_per_s=f"{steps_per_s:.0f}"
+    try:
+        for _ in range(epochs):
+            epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
+            losses = []
+            for _ in range(config.cycles_per_epoch):
+                # 1. collect whole episodes with exploration; each cycle is seeded by the episode count (a
+                # prefetching collector, whose worker runs a cycle ahead, was seeded once)
+                t = time.perf_counter()
+                if not collection.prefetches:
+                    collector.set_seed(config.seed + agent.episodes)
+                episodes = as_episodes(next(batches), agent.horizon)
+                agent.replay.extend(episodes)
+                agent.episodes += episodes.shape[0]
+                agent.env_steps += episodes.numel()
+                # 2. normaliser statistics from the new episodes, relabelled as training will see them
+                update_normalizers(agent, episodes, reward_fn)
+                collect_time += time.perf_counter() - t
+                # 3. gradient updates on relabelled batches, then the targets follow; neither replay nor
+                # normaliser changes during the updates, so the cycle's batches are drawn and normalised
+                # at once
+                t = time.perf_counter()
+                drawn = agent.sample(config.updates_per_cycle, config.batch_size)
+                for batch in drawn.unbind(0):
+                    losses.append(agent.update(batch))
+                check_finite(losses[-1], agent)  # before a diverged policy collects or is saved
+                agent.target_updater.step()
+                update_time += time.perf_counter() - t
+                bar.update()
+                # a prefetching worker collects all epoch long
+                collected = time.perf_counter() - epoch_start if collection.prefetches else collect_time
+                steps_per_s = (agent.env_steps - first_step) / max(collect_total + collected, 1e-9)
+                bar.set_postfix(
+                    epoch=agent.epoch + 1, success=f"{last_success:.2f}", steps_per_s=f"{steps_per_s:.0f}"
+                )
+            if collection.prefetches:
+                collect_time = time.perf_counter() - epoch_start
+            # 4. deterministic test episodes on held-out seeds
+            agent.epoch += 1
+            seeds = [
+                TEST_SEED_OFFSET + config.seed * 10_000 + agent.epoch * config.test_episodes + i
+                for i in range(config.test_episodes)
+            ]
+            success = evaluate(agent.policy, test_envs, seeds)
+            metrics = EpochMetrics(
+                epoch=agent.epoch,
+                success_rate=success,
+                critic_loss=float(np.mean([x["critic_loss"] for x in losses])),
+                actor_loss=float(np.mean([x["actor_loss"] for x in losses if "actor_loss" in x])),
+                q_mean=float(np.mean([x["q_mean"] for x in losses])),
+                env_steps=agent.env_steps,
+                updates=agent.updates,
+                env_steps_per_s=config.cycles_per_epoch
+                * config.episodes_per_cycle
+                * agent.horizon
+                / max(collect_time, 1e-9),
+                updates_per_s=config.cycles_per_epoch * config.updates_per_cycle / max(update_time, 1e-9),
+                seconds=time.perf_counter() - epoch_start,
+                bc_loss=mean_of(losses, "bc_loss"),
+                bc_filter_rate=mean_of(losses, "bc_filter_rate"),
             )
-        if collection.prefetches:
-            collect_time = time.perf_counter() - epoch_start
-        # 4. deterministic test episodes on held-out seeds
-        agent.epoch += 1
-        seeds = [
-            TEST_SEED_OFFSET + config.seed * 10_000 + agent.epoch * config.test_episodes + i
-            for i in range(config.test_episodes)
-        ]
-        success = evaluate(agent.policy, test_envs, seeds)
-        metrics = EpochMetrics(
-            epoch=agent.epoch,
-            success_rate=success,
-            critic_loss=float(np.mean([x["critic_loss"] for x in losses])),
-            actor_loss=float(np.mean([x["actor_loss"] for x in losses if "actor_loss" in x])),
-            q_mean=float(np.mean([x["q_mean"] for x in losses])),
-            env_steps=agent.env_steps,
-            updates=agent.updates,
-            env_steps_per_s=config.cycles_per_epoch
-            * config.episodes_per_cycle
-            * agent.horizon
-            / max(collect_time, 1e-9),
-            updates_per_s=config.cycles_per_epoch * config.updates_per_cycle / max(update_time, 1e-9),
-            seconds=time.perf_counter() - epoch_start,
-            bc_loss=mean_of(losses, "bc_loss"),
-            bc_filter_rate=mean_of(losses, "bc_filter_rate"),
-        )
-        result.history.append(metrics)
-        last_success, collect_total = success, collect_total + collect_time
-        if on_epoch is not None:
-            on_epoch(metrics, agent)
-
-    bar.close()
-    collector.shutdown()
-    for env in test_envs:
-        env.close()
+            result.history.append(metrics)
+            last_success, collect_total = success, collect_total + collect_time
+            if on_epoch is not None:
+                on_epoch(metrics, agent)
+    finally:  # however it ends (a Ctrl-C, a full disk): the bar clears its line, the workers stop
+        bar.close()
+        collector.shutdown()
+        for env in test_envs:
+            env.close()
     return result

@@ -251,8 +251,8 @@ def run_workflow(
         raise Interrupted(parent.info.run_id, current) from None
     except BaseException as error:
         line = error_line(error)
-        if isinstance(error, OSError) and current is not None:  # a store or disk that is full, read-only...
-            line = f"stage {current}: {line}"
+        if isinstance(error, OSError):  # a store or disk that is full, read-only...: which stage met it
+            line = f"stage {current}: {line}" if current is not None else f"workflow {workflow.name}: {line}"
         mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, line)
         _end_all(RunStatus.to_string(RunStatus.FAILED))
         if isinstance(error, (WorkflowError, OSError)):
