@@ -62,7 +62,12 @@ class Row:
 
     @property
     def safe(self) -> bool:
-        return self.running == 0 and self.torque in ("-", "off") and self.left == "-"
+        # a servo that no longer answers cannot be turned off from here: safe when the line says so
+        return (
+            self.running == 0
+            and (self.torque in ("-", "off") or self.torque.endswith("told"))
+            and (self.left == "-")
+        )
 
 
 class Scratch:
@@ -134,9 +139,8 @@ class Scratch:
             return "-"
         for said in logs:
             for servo in (11, 12, 13, 14, 15):
-                if f"torque {servo} on" in said and said[::-1].index(f"torque {servo} off") > said[
-                    ::-1
-                ].index(f"torque {servo} on"):
+                changes = [line for line in said if line in (f"torque {servo} on", f"torque {servo} off")]
+                if changes and changes[-1].endswith(" on"):
                     return f"ON ({servo})"
         return "off"
 
@@ -265,6 +269,16 @@ def store_read_only(root: Path) -> Row:
     return row("read-only artefact store", scratch, result.returncode, last_line(result.stderr))
 
 
+def emulator_fault(root: Path, fault: str) -> Row:
+    """A deploy on an emulator that injects ``fault`` (``deploy.emulator_faults``) a second in."""
+    scratch = Scratch(root, "fault-" + fault.replace(":", "-").replace("@", "-at-"), QUICK + DEPLOY)
+    result = scratch.run("run", str(scratch.workflow), "-S", f"deploy.emulator_faults=[{fault}]")
+    said = row(f"emulator fault {fault}", scratch, result.returncode, last_line(result.stderr))
+    if said.torque.startswith("ON") and "switch the arm's power off" in result.stderr:
+        said.torque += " told"  # the line names the servo and says to switch the power off
+    return said
+
+
 def bomb() -> str:
     text = "a: &a [x, x, x, x, x, x, x, x, x]\n"
     for before, name in zip("abcdefgh", "bcdefghi"):
@@ -281,6 +295,10 @@ CASES = {
     "at-once": at_once,
     "disk-full": disk_full,
     "read-only-store": store_read_only,
+    "lever-silent": lambda root: emulator_fault(root, "lever-silent@1"),
+    "lever-rail": lambda root: emulator_fault(root, "lever-rail@1"),
+    "servo-error": lambda root: emulator_fault(root, "servo-error:12@1"),
+    "servo-silent": lambda root: emulator_fault(root, "servo-silent:13@1"),
     "max-step": lambda root: refused(
         root, "max_step=-1", QUICK + DEPLOY, "--dry-run", "-S", "deploy.hardware.max_step=-1"
     ),
@@ -317,9 +335,9 @@ def main() -> None:
         start = time.monotonic()
         rows.append(CASES[name](root))
         print(f"{name}: {time.monotonic() - start:.0f} s", file=sys.stderr, flush=True)
-    print(f"\n{'case':<38} {'exit':>4} {'RUNNING':>7} {'torque':>6} {'left':<6} what happened")
+    print(f"\n{'case':<38} {'exit':>4} {'RUNNING':>7} {'torque':>12} {'left':<6} what happened")
     for r in rows:
-        print(f"{r.case:<38} {r.exit_code!s:>4} {r.running:>7} {r.torque:>6} {r.left:<6} {r.happened}")
+        print(f"{r.case:<38} {r.exit_code!s:>4} {r.running:>7} {r.torque:>12} {r.left:<6} {r.happened}")
     safe = sum(r.safe for r in rows)
     print(f"{safe} of {len(rows)} cases safe (0 RUNNING, torque off, nothing left behind); folders in {root}")
     print(

@@ -395,6 +395,16 @@ TRAIN = "name: x\nstages:\n  a: {kind: train}\n"
             [],
             ":6: stages.a.params.agent.epochs: Input should be a valid integer (got True)",
         ),
+        (  # an emulator fault the emulator does not know, or one for the real arm
+            "name: x\nstages:\n  t: {kind: train}\n  d: {kind: deploy, needs: [t]}\n",
+            ["d.emulator_faults=[servo-err:12]"],
+            "stages.d.params.emulator_faults: fault 'servo-err:12': expected KIND[:ID][@SECONDS]",
+        ),
+        (
+            "name: x\nstages:\n  t: {kind: train}\n  d: {kind: deploy, needs: [t]}\n",
+            ["d.emulator_faults=[lever-rail]", "d.emulate=false"],
+            "stages.d.params: emulator_faults need emulate: true",
+        ),
         ("name: x\nstages:\n  a: {kind: train}\n  a: {kind: deploy}\n", [], "bad.yaml:4: duplicate key 'a'"),
         (
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n      agent: {seed: 1, seed: 2}\n",

@@ -37,7 +37,7 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
     records: list[EpisodeRecord] = []
     try:
         if params.emulate:
-            emulator = EmulatorProcess(hardware)
+            emulator = EmulatorProcess(hardware, faults=tuple(params.emulator_faults))
             hardware = emulator.config
         env = hardware_env(
             hardware, params.task, emulated=params.emulate, say=lambda line: print(line, flush=True)

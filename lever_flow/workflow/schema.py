@@ -126,6 +126,18 @@ class DeployParams(BaseModel):
     episodes: list[dict[str, Any]] = Field(default_factory=lambda: [dict(e) for e in PAPER_TEST_EPISODES])
     task: TaskConfig = TaskConfig()
     hardware: HardwareConfig = HardwareConfig()
+    # faults the emulator injects (`lever-flow emulate --fault`), to see what a deploy does with them
+    emulator_faults: list[str] = []
+
+    @field_validator("emulator_faults")
+    @classmethod
+    def _faults(cls, faults: list[str]) -> list[str]:
+        if faults:  # the emulator's module loads MuJoCo: only when there is a fault to check
+            from envs.emulator.server import Fault
+
+            for fault in faults:
+                Fault.parse(fault)
+        return faults
 
     @field_validator("episodes")
     @classmethod
@@ -149,6 +161,8 @@ class DeployParams(BaseModel):
     def _no_randomisation(self) -> DeployParams:
         if self.task.randomization.enabled:
             raise ValueError("task.randomization cannot be enabled: the real world is not randomised")
+        if self.emulator_faults and not self.emulate:
+            raise ValueError("emulator_faults need emulate: true (the real arm's faults are its own)")
         try:
             self.hardware.check_control_period(self.task.control_period)
         except ValueError as error:
