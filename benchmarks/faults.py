@@ -279,6 +279,25 @@ def emulator_fault(root: Path, fault: str) -> Row:
     return said
 
 
+def port_vanishes(root: Path) -> Row:
+    """The deploy's emulator killed mid-episode: both its ports vanish under the deploy (EIO), as when the
+    arm's USB cable is pulled."""
+    scratch = Scratch(root, "port-vanishes", QUICK + DEPLOY)
+    process = scratch.start("run", str(scratch.workflow))
+    wait_for(process, "deploy: running")
+    time.sleep(3.0)  # inside the first episode
+    emulators = subprocess.run(
+        ["pgrep", "-f", "cli emulate"], capture_output=True, text=True
+    ).stdout.split()  # this case's: the others have ended
+    for pid in emulators:
+        os.kill(int(pid), signal.SIGKILL)
+    _, err = process.communicate(timeout=120)
+    said = row("the arm's ports vanish mid-episode", scratch, process.returncode, last_line(err))
+    if said.torque.startswith("ON") and "switch the arm's power off" in err:
+        said.torque += " told"
+    return said
+
+
 def bomb() -> str:
     text = "a: &a [x, x, x, x, x, x, x, x, x]\n"
     for before, name in zip("abcdefgh", "bcdefghi"):
@@ -299,6 +318,7 @@ CASES = {
     "lever-rail": lambda root: emulator_fault(root, "lever-rail@1"),
     "servo-error": lambda root: emulator_fault(root, "servo-error:12@1"),
     "servo-silent": lambda root: emulator_fault(root, "servo-silent:13@1"),
+    "port-vanishes": port_vanishes,
     "max-step": lambda root: refused(
         root, "max_step=-1", QUICK + DEPLOY, "--dry-run", "-S", "deploy.hardware.max_step=-1"
     ),

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 
 from envs.hardware.errors import HardwareError
@@ -29,6 +31,9 @@ class EmulatorProcess:
             command += ["--fault", fault]
         self.process = subprocess.Popen(
             command,
+            # its temporary folders inside this process's (the command's scratch folder, removed however
+            # the command ends), so that nothing of an emulator killed outright stays behind
+            env={**os.environ, "TMPDIR": tempfile.gettempdir()},
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
