@@ -127,7 +127,8 @@ def main() -> None:
     policy = Agent.load(args.agent).state_policy()
     task, hardware = TaskConfig(), HardwareConfig()
 
-    rows: dict[str, dict] = {"mujoco": describe(mujoco_episodes(policy, task, hardware))}
+    nominal = mujoco_episodes(policy, task, hardware)
+    rows: dict[str, dict] = {"mujoco": describe(nominal)}
     starts = []
     for repeat in range(args.repeats):
         records = emulator_episodes(policy, task, hardware)
@@ -137,7 +138,7 @@ def main() -> None:
     rows["mujoco + sensors"] = describe(mujoco_episodes(policy, task, hardware, sensors=True))
     rows["mujoco + start pose"] = describe(mujoco_episodes(policy, task, hardware, start_joints=joints))
     rows["mujoco + both"] = describe(mujoco_episodes(policy, task, hardware, True, joints))
-    nominal_start = [r.states[0, :5].astype(float) for r in mujoco_episodes(policy, task, hardware)]
+    nominal_start = [r.states[0, :5].astype(float) for r in nominal]
     rng, draws = np.random.default_rng(0), []
     for _ in range(args.start_draws):
         off = [q + np.r_[0, rng.uniform(-1, 1, 3) * START_POSE_TOLERANCE, 0] for q in nominal_start]

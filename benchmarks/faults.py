@@ -63,11 +63,8 @@ class Row:
     @property
     def safe(self) -> bool:
         # a servo that no longer answers cannot be turned off from here: safe when the line says so
-        return (
-            self.running == 0
-            and (self.torque in ("-", "off") or self.torque.endswith("told"))
-            and (self.left == "-")
-        )
+        torque_safe = self.torque in ("-", "off") or self.torque.endswith("told")
+        return self.running == 0 and torque_safe and self.left == "-"
 
 
 class Scratch:
@@ -155,6 +152,15 @@ def last_line(text: str) -> str:
 
 def row(case: str, scratch: Scratch, result_code: int | None, said: str) -> Row:
     return Row(case, said, result_code, scratch.running(), scratch.torque(), scratch.left())
+
+
+def deploy_row(case: str, scratch: Scratch, result_code: int | None, stderr: str) -> Row:
+    """``row`` of a deploy that met a fault: torque left on is "told" when the command's line names the
+    servo and says to switch the power off (a servo that no longer answers cannot be turned off)."""
+    said = row(case, scratch, result_code, last_line(stderr))
+    if said.torque.startswith("ON") and "switch the arm's power off" in stderr:
+        said.torque += " told"
+    return said
 
 
 def wait_for(process: subprocess.Popen, prefix: str, timeout: float = 300) -> None:
@@ -273,10 +279,7 @@ def emulator_fault(root: Path, fault: str) -> Row:
     """A deploy on an emulator that injects ``fault`` (``deploy.emulator_faults``) a second in."""
     scratch = Scratch(root, "fault-" + fault.replace(":", "-").replace("@", "-at-"), QUICK + DEPLOY)
     result = scratch.run("run", str(scratch.workflow), "-S", f"deploy.emulator_faults=[{fault}]")
-    said = row(f"emulator fault {fault}", scratch, result.returncode, last_line(result.stderr))
-    if said.torque.startswith("ON") and "switch the arm's power off" in result.stderr:
-        said.torque += " told"  # the line names the servo and says to switch the power off
-    return said
+    return deploy_row(f"emulator fault {fault}", scratch, result.returncode, result.stderr)
 
 
 def port_vanishes(root: Path) -> Row:
@@ -292,10 +295,7 @@ def port_vanishes(root: Path) -> Row:
     for pid in emulators:
         os.kill(int(pid), signal.SIGKILL)
     _, err = process.communicate(timeout=120)
-    said = row("the arm's ports vanish mid-episode", scratch, process.returncode, last_line(err))
-    if said.torque.startswith("ON") and "switch the arm's power off" in err:
-        said.torque += " told"
-    return said
+    return deploy_row("the arm's ports vanish mid-episode", scratch, process.returncode, err)
 
 
 def bomb() -> str:
