@@ -189,7 +189,6 @@ def train(
             return
         typer.echo(f"resuming {checkpoint} at epoch {agent.epoch} of {config.epochs}")
     task = TaskConfig(
-        grasp_start_probability=config.grasp_start_probability,
         randomization=DynamicsRandomization(enabled=randomize),
     )
 

@@ -170,7 +170,7 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
     time and floor."""
     variant = VARIANTS[name]
     config = variant.config(seed, args.torch_threads)
-    paper_task = TaskConfig(grasp_start_probability=AgentConfig.grasp_start_probability)
+    paper_task = TaskConfig()
     task = dataclasses.replace(paper_task, **variant.task)
     clock = PhysicsClock(functools.partial(LeverPyBulletEnv, task))  # training's envs: their physics timed
     evaluation_env = functools.partial(LeverPyBulletEnv, paper_task)

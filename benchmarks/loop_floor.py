@@ -112,9 +112,7 @@ class HandWrittenCollector:
 
 def measure(collector: str, config: AgentConfig) -> dict:
     """One training run of ``config`` with ``collector``, its wall time and its floor."""
-    make_env = functools.partial(
-        LeverPyBulletEnv, TaskConfig(grasp_start_probability=config.grasp_start_probability)
-    )
+    make_env = functools.partial(LeverPyBulletEnv, TaskConfig())
     clock, floor = PhysicsClock(make_env), Floor(config)
     swap = (
         mock.patch.object(training, "make_collector", HandWrittenCollector)

@@ -28,7 +28,6 @@ from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.randomization import Dynamics, DynamicsRandomization
 from envs.task import TaskConfig
-from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.train import Agent, held_out_seeds
 from lever_flow.episodes import run_episodes, summary
 
@@ -39,10 +38,7 @@ HOLD_STEPS = 40  # 2 s of zero actions: each step's target is where the joint is
 
 def task(randomization: DynamicsRandomization | None = None) -> TaskConfig:
     """The task as training sees it (half the episodes from a grasping start)."""
-    return TaskConfig(
-        grasp_start_probability=AgentConfig.grasp_start_probability,
-        randomization=randomization or DynamicsRandomization(),
-    )
+    return TaskConfig(randomization=randomization or DynamicsRandomization())
 
 
 def stiffer_servos(gain: float) -> TaskConfig:

@@ -229,7 +229,7 @@ def main() -> None:
         config = AgentConfig(
             seed=seed, epochs=args.epochs, algorithm=args.algorithm, torch_threads=args.torch_threads
         )
-        task = TaskConfig(grasp_start_probability=config.grasp_start_probability)
+        task = TaskConfig()
         make_env = functools.partial(LeverPyBulletEnv, task)
         clock = PhysicsClock(make_env)  # the training's envs; held-out episodes are not timed
         curve = HeldOutCurve(make_env, seed, args.eval_episodes, args.held_out_every)

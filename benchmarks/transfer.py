@@ -44,7 +44,7 @@ def stage_params(stage: str, overrides: list[str]) -> TrainParams:
 
 def env_factory(params: TrainParams, randomised: bool | None = None):
     """The stage's env (as the train stage builds it), optionally with randomisation switched."""
-    task = dataclasses.replace(params.task, grasp_start_probability=params.agent.grasp_start_probability)
+    task = params.task
     if randomised is not None:
         task = dataclasses.replace(
             task, randomization=dataclasses.replace(task.randomization, enabled=randomised)

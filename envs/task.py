@@ -77,7 +77,9 @@ class TaskConfig:
     min_start_goal_gap: float = 0.4  # rad: |start - goal| must exceed this
     lever_distance: tuple[float, float] = (0.18, 0.26)  # m from the robot base (ours)
     lever_bearing: tuple[float, float] = (-0.5, 0.5)  # rad about the robot base (ours)
-    grasp_start_probability: float = 0.0  # episodes without a "start" option that start grasping
+    # episodes without a "start" option that start grasping the lever: half, as the paper trains (and as
+    # the held-out episodes are drawn; the paper's five test episodes say they start home)
+    grasp_start_probability: float = 0.5
     # ... and that start reaching (ours): the open gripper just behind the handle, so that what lies between
     # home and a grasp is practised too (the reward sees only the lever, which a home start rarely moves)
     reach_start_probability: float = 0.0

@@ -34,7 +34,8 @@ def test_sampled_episodes_respect_the_paper_and_our_ranges():
     assert distance.min() >= 0.18 and distance.max() <= 0.26
     assert bearing.min() >= -0.5 and bearing.max() <= 0.5
     assert np.all(positions[:, 2] == 0.0)
-    assert {e.start for e in episodes} == {"home"}
+    grasping = np.mean([e.start == "grasp" for e in episodes])
+    assert {e.start for e in episodes} == {"home", "grasp"} and abs(grasping - 0.5) < 0.05  # the paper's half
 
 
 def test_every_sampled_lever_position_can_be_grasped_over_the_goal_range():

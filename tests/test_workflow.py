@@ -861,3 +861,34 @@ def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_i
     assert "--resume" in lines[0] and "Traceback" not in result.stderr
     assert {r.info.status for r in runs_of(tmp_path)} == {"FAILED"}
     assert not list(tmp_path.rglob(".*.partial"))
+
+
+def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as_mlflow_logged_it(
+    tmp_path, monkeypatch
+):
+    from envs.pybullet_sim import LeverPyBulletEnv
+    from lever_flow.workflow import engine, train_stage
+    from lever_flow.workflow.loader import load_workflow
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    shares = []
+
+    class Recorded(LeverPyBulletEnv):
+        def __init__(self, config, render_mode=None):
+            shares.append(config.grasp_start_probability)
+            super().__init__(config, render_mode)
+
+    monkeypatch.setattr(train_stage, "env_class", lambda backend: Recorded)
+    document = yaml.safe_load(SMOKE.read_text())
+    pretrain = document["stages"]["pretrain"]
+    pretrain["params"]["task"] = {"grasp_start_probability": 0.2}
+    document["stages"] = {"pretrain": pretrain}
+    workflow = tmp_path / "pretrain.yaml"
+    workflow.write_text(yaml.safe_dump(document))
+    engine.run_workflow(load_workflow(workflow), tracking_uri=uri, echo=lambda line: None)
+    stage = next(r for r in runs_of(tmp_path) if r.data.tags.get("lever_flow.stage") == "pretrain")
+    logged = float(stage.data.params["pretrain.task.grasp_start_probability"])
+    # the collector's, the test episodes' and the held-out episodes' envs: all of them
+    assert len(shares) > 3 and set(shares) == {logged} == {0.2}

@@ -73,7 +73,6 @@ class AgentConfig:
     epochs: StrictInt = 50
     episodes_per_epoch: StrictInt = 30  # the paper: 50 x 30 = 1500 training episodes
     test_episodes: StrictInt = 10  # deterministic, per epoch: success_rate
-    grasp_start_probability: float = 0.5  # training episodes that start grasping the lever
     # fine-tuning (ours): this share of every batch comes from the upstream stage's replay, the episodes of
     # the simulator it was trained in (RLPD's symmetric sampling), so the critic is not refit to the
     # first few episodes of the new simulator alone; needs a checkpoint saved with its replay

@@ -36,6 +36,7 @@ from lever_flow.agent.normalizer import Normalizer
 logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 EnvFactory = Callable[[], gym.Env]
+AGENT_SETTINGS = frozenset(f.name for f in fields(AgentConfig))
 TEST_SEED_OFFSET = 1_000_000  # test episodes use seeds no training episode uses
 HELD_OUT_SEED = 5_000_000  # final held-out evaluations: seeds no training or test episode uses
 DEMONSTRATION_SEED = 3_000_000  # the oracle's demonstrations: seeds no training, test or held-out one uses
@@ -285,9 +286,10 @@ class Agent:
     @classmethod
     def load(cls, path: str | Path, config: AgentConfig | None = None) -> Agent:
         state = read_checkpoint(path)
+        # a checkpoint saved before grasp_start_probability moved to the task's config still holds it
+        saved = {k: v for k, v in state["config"].items() if k in AGENT_SETTINGS}
         agent = cls(
-            config
-            or AgentConfig(**{**state["config"], "hidden_sizes": tuple(state["config"]["hidden_sizes"])}),
+            config or AgentConfig(**{**saved, "hidden_sizes": tuple(saved["hidden_sizes"])}),
             *state["sizes"],
         )
         agent.load_state_dict(state)

@@ -3,7 +3,6 @@ train stages that learn from them (Nair et al. 2018)."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import tempfile
 from pathlib import Path
@@ -71,8 +70,7 @@ def demonstrations_dataset(demonstrations: Demonstrations, run_id: str) -> Numpy
 
 def run_demonstrate_stage(params: DemonstrateParams, upstream: list[Upstream]) -> dict[str, float]:
     """Record the oracle's episodes inside the active MLflow run: the artefact, the dataset, the metrics."""
-    # the start distribution of a train stage: its agent's share of episodes that start grasping
-    task = dataclasses.replace(params.task, grasp_start_probability=params.grasp_start_probability)
+    task = params.task
     seeds = demonstration_seeds(params.seed, params.demonstrations.episodes)
     demonstrations = record(functools.partial(env_class(params.backend), task), seeds)
     run_id = mlflow.active_run().info.run_id

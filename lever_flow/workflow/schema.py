@@ -66,9 +66,7 @@ class DemonstrateParams(BaseModel):
     backend: Backend = "pybullet"
     # its ``episodes``: how many are recorded (batch_share and bc_weight are the train stage's agent's)
     demonstrations: DemonstrationConfig = DemonstrationConfig()
-    task: TaskConfig = TaskConfig()
-    # episodes that start grasping the lever: as many as a train stage's (its agent's setting)
-    grasp_start_probability: Annotated[float, Field(ge=0, le=1)] = AgentConfig.grasp_start_probability
+    task: TaskConfig = TaskConfig()  # its grasp_start_probability: the share of episodes that start grasping
     seed: Annotated[StrictInt, Field(ge=0)] = 0  # episode i resets with seed demonstration_seeds(seed)[i]
 
     @model_validator(mode="before")

@@ -4,7 +4,6 @@ demonstrations of an upstream demonstrate stage, tracked in MLflow."""
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
 import tempfile
 from pathlib import Path
@@ -41,7 +40,7 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
     """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model,
     then the held-out evaluation and the paper's five test episodes (plots, table, Rerun recordings)."""
     config = params.agent
-    task = dataclasses.replace(params.task, grasp_start_probability=config.grasp_start_probability)
+    task = params.task
     make_env = functools.partial(env_class(params.backend), task)
     seeds = held_out_seeds(config.seed, params.eval_episodes)
     with tempfile.TemporaryDirectory() as workdir:
