@@ -384,3 +384,12 @@ def test_training_that_diverges_stops_in_one_line_before_the_policy_collects_aga
     config = dataclasses.replace(TINY, epochs=3)
     with pytest.raises(TrainingDiverged, match=r"^training diverged in epoch 2 \(critic_loss nan"):
         train(PointGoalEnv, config, on_epoch=poison, progress=False)
+
+
+def test_a_checkpoint_saved_when_the_agent_owned_the_grasp_start_share_still_loads(tmp_path):
+    agent = make_agent(PointGoalEnv(), TINY)
+    state = agent.state_dict()
+    state["config"]["grasp_start_probability"] = 0.5  # what checkpoints held before TaskConfig owned it
+    torch.save(state, tmp_path / "old.pt")
+    loaded = Agent.load(tmp_path / "old.pt")
+    assert loaded.config == TINY and not hasattr(loaded.config, "grasp_start_probability")
