@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 from typer.core import TyperGroup
 
-from envs import BACKENDS
+from envs import BACKENDS, check_randomization
 from lever_flow import stopping
 
 
@@ -47,6 +47,7 @@ class Start(StrEnum):
 
 
 Backend = StrEnum("Backend", {name: name for name in BACKENDS})  # the simulators envs/ offers
+RANDOMIZING = ", ".join(name for name, backend in BACKENDS.items() if backend.randomizes)
 
 
 @app.callback()
@@ -63,7 +64,7 @@ def oracle(
     ] = Start.home,
     backend: Annotated[Backend, typer.Option(help="Simulator to run in.")] = Backend.pybullet,
     randomize: Annotated[
-        bool, typer.Option(help="Randomise the lever and servo dynamics per episode (MuJoCo only).")
+        bool, typer.Option(help=f"Randomise the lever and servo dynamics per episode ({RANDOMIZING} only).")
     ] = False,
     gui: Annotated[bool, typer.Option(help="Show the simulator's window (needs a display).")] = False,
 ) -> None:
@@ -74,8 +75,7 @@ def oracle(
     from envs.randomization import DynamicsRandomization
     from envs.task import TaskConfig
 
-    if randomize and backend is not Backend.mujoco:
-        raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
+    _check_randomization(backend, randomize)
     if gui and not _has_display():  # else a silent exit 1
         _fail("--gui needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set)")
     config = TaskConfig(randomization=DynamicsRandomization(enabled=randomize))
@@ -123,7 +123,7 @@ def train(
         Algorithm | None, typer.Option(help="DDPG as in the paper, or TD3 (default: ddpg).")
     ] = None,
     lr: Annotated[float | None, typer.Option(help="Actor and critic learning rate (default: 1e-3).")] = None,
-    randomize: Annotated[bool, typer.Option(help="Dynamics randomisation (MuJoCo only).")] = False,
+    randomize: Annotated[bool, typer.Option(help=f"Dynamics randomisation ({RANDOMIZING} only).")] = False,
     checkpoint: Annotated[
         str, typer.Option(help="Where to write the checkpoint after every epoch.")
     ] = "agent.pt",
@@ -142,10 +142,10 @@ def train(
     from envs import env_class
     from envs.randomization import DynamicsRandomization
     from envs.task import TaskConfig
+    from lever_flow.agent.checkpoint import load_agent, save_checkpoint
     from lever_flow.agent.config import AgentConfig
 
-    if randomize and backend is not Backend.mujoco:
-        raise typer.BadParameter("dynamics randomisation needs --backend mujoco", param_hint="--randomize")
+    _check_randomization(backend, randomize)
     target = Path(checkpoint)
     if target.is_dir() or not target.parent.is_dir():  # found now, not when the first epoch is saved
         problem = "is a directory" if target.is_dir() else f"its directory {target.parent} does not exist"
@@ -164,13 +164,13 @@ def train(
         except ValueError as error:
             raise typer.BadParameter(str(error), param_hint="--lr") from None
     # the agent imports torch and TorchRL (seconds): only once the options are known to be good
-    from lever_flow.agent.train import Agent, CheckpointError
-    from lever_flow.agent.train import train as run_training
+    from lever_flow.agent.checkpoint import CheckpointError
+    from lever_flow.agent.loop import train as run_training
 
     agent = None
     if resume:
         try:
-            agent = Agent.load(checkpoint)
+            agent = load_agent(checkpoint)
         except CheckpointError as error:
             raise typer.BadParameter(str(error), param_hint="--checkpoint") from None
         for name, value in chosen.items():  # a resumed run goes on as it was trained
@@ -196,7 +196,7 @@ def train(
 
     def report(metrics, agent):
         nonlocal saved_epoch
-        agent.save(checkpoint, include_replay=True)  # with the buffer, --resume continues exactly
+        save_checkpoint(agent, checkpoint, include_replay=True)  # with the buffer, --resume continues exactly
         saved_epoch = metrics.epoch
         typer.echo(
             f"epoch {metrics.epoch:>3}  success {metrics.success_rate:.2f}  "
@@ -229,6 +229,16 @@ DefaultTrackingUri = Annotated[
     str | None,
     typer.Option(help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)."),
 ]
+
+
+def _check_randomization(backend: Backend, randomize: bool) -> None:
+    try:
+        check_randomization(backend.value, randomize)
+    except ValueError:  # said short: Typer's box is 80 columns wide
+        needed = " or ".join(RANDOMIZING.split(", "))
+        raise typer.BadParameter(
+            f"dynamics randomisation needs --backend {needed}", param_hint="--randomize"
+        ) from None
 
 
 def _fail(message: str) -> None:
@@ -276,8 +286,9 @@ def run(
     tracking_uri: DefaultTrackingUri = None,
 ) -> None:
     """Run a workflow; prints the workflow's MLflow run id."""
-    from lever_flow.workflow.engine import Interrupted, StageFailed, run_workflow
-    from lever_flow.workflow.loader import WorkflowError, load_workflow
+    from lever_flow.workflow.engine import run_workflow
+    from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError
+    from lever_flow.workflow.loader import load_workflow
 
     def resume_line(run_id: str) -> str:  # the same file and parameters: --resume refuses others
         again = _command("run", file, overrides=set_, tracking_uri=tracking_uri)
@@ -333,7 +344,7 @@ def sweep(
     """Run a workflow over a grid of parameter values and seeds; prints mean ± std of the headline metrics
     per grid point, and the sweep's MLflow run id."""
     from lever_flow.sweep import format_table, run_sweep
-    from lever_flow.workflow.loader import WorkflowError
+    from lever_flow.workflow.errors import WorkflowError
 
     if ray_address is not None and executor is not Executor.ray:
         _fail("--ray-address needs --executor ray")
@@ -376,8 +387,8 @@ def stage(
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
 ) -> None:
     """Run one stage of an existing workflow run again, on its upstream stages' artefacts."""
-    from lever_flow.workflow.engine import Interrupted, run_workflow, workflow_of_run
-    from lever_flow.workflow.loader import WorkflowError
+    from lever_flow.workflow.engine import run_workflow, workflow_of_run
+    from lever_flow.workflow.errors import Interrupted, WorkflowError
 
     try:
         loaded = workflow_of_run(run_id, tuple(set_ or ()), tracking_uri)

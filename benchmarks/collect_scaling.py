@@ -22,8 +22,9 @@ import time
 import torch
 
 from envs import BACKENDS, env_class
+from lever_flow.agent.agent import make_agent
 from lever_flow.agent.config import AgentConfig, CollectorConfig
-from lever_flow.agent.train import make_agent, make_collector
+from lever_flow.agent.loop import make_collector
 
 
 def measure(sim: str, collection: CollectorConfig, episodes: int, cycles: int) -> dict:

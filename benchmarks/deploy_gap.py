@@ -39,7 +39,7 @@ from envs.hardware.sim import hardware_env
 from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.params import START_POSE_TOLERANCE
 from envs.task import PAPER_TEST_EPISODES, STATE_NAMES, TaskConfig
-from lever_flow.agent.train import Agent
+from lever_flow.agent.checkpoint import load_policy
 from lever_flow.episodes import EpisodeRecord, run_episode
 
 LEVER = STATE_NAMES.index("lever_angle")
@@ -124,7 +124,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="deploys on the emulator")
     parser.add_argument("--start-draws", type=int, default=20, help="MuJoCo runs from start poses off home")
     args = parser.parse_args()
-    policy = Agent.load(args.agent).state_policy()
+    policy = load_policy(args.agent)
     task, hardware = TaskConfig(), HardwareConfig()
 
     nominal = mujoco_episodes(policy, task, hardware)

@@ -25,8 +25,8 @@ import torch
 from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.task import PAPER_TEST_EPISODES, TaskConfig
 from lever_flow import explain
+from lever_flow.agent.agent import Agent
 from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.train import Agent
 from lever_flow.episodes import run_episode
 from lever_flow.workflow.schema import ExplainParams
 

@@ -41,8 +41,9 @@ from transfer import code_fingerprint, positive
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import PAPER_TEST_EPISODES, TaskConfig
+from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig, DemonstrationConfig
-from lever_flow.agent.train import demonstration_seeds, train
+from lever_flow.agent.loop import demonstration_seeds, train
 from lever_flow.demonstrations import record
 from lever_flow.episodes import run_episode
 
@@ -98,6 +99,15 @@ VARIANTS = {
     ),
     "demos_bc100": Variant(
         "demos, behaviour cloning weighted 100", {"epochs": 10, "demonstrations": {"bc_weight": 100.0}}
+    ),
+    "demos1000_share50": Variant(
+        "demos with 1,000 oracle demonstrations, half of every batch from them",
+        {"epochs": 10, "demonstrations": {"episodes": 1000, "batch_share": 0.5}},
+    ),
+    "demos1000_share50_gripper_free": Variant(
+        "demos1000_share50 without the action penalty on the gripper's command (the oracle's is +-1; the "
+        "penalty pulls it to 0, its open/close switch)",
+        {"epochs": 10, "gripper_action_l2": 0.0, "demonstrations": {"episodes": 1000, "batch_share": 0.5}},
     ),
     "demos_updates80_bc10": Variant(
         "demos, cloning weighted 10, 80 updates a cycle",
@@ -198,7 +208,9 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
     steps = agent.env_steps + config.epochs * config.test_episodes * agent.horizon
     floor_s = floor.total(agent.updates, steps, clock)
     save.parent.mkdir(parents=True, exist_ok=True)
-    agent.save(save, include_replay=True)  # with its replay: a fine-tune can draw on it (transfer.py)
+    save_checkpoint(
+        agent, save, include_replay=True
+    )  # with its replay: a fine-tune can draw on it (transfer.py)
     return {
         "variant": name,
         "seed": seed,

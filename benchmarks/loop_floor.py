@@ -30,9 +30,11 @@ from transfer import positive
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
-from lever_flow.agent import train as training
+from lever_flow.agent import loop
+from lever_flow.agent.agent import Agent
 from lever_flow.agent.config import AgentConfig, CollectorConfig
 from lever_flow.agent.exploration import explore
+from lever_flow.agent.loop import train
 
 COLLECTORS = ("torchrl", "hand-written")
 
@@ -42,7 +44,7 @@ class HandWrittenCollector:
     episode, reset with seed ``s + i`` after ``set_seed(s)``, one call of the exploring policy per step for
     all envs, a batch of whole episodes [envs, horizon] with the same keys. No TorchRL on the way."""
 
-    def __init__(self, make_env, agent: training.Agent, collection: CollectorConfig):
+    def __init__(self, make_env, agent: Agent, collection: CollectorConfig):
         if collection.backend != "local":
             raise ValueError("the hand-written loop collects in this process only")
         self.envs = [make_env() for _ in range(agent.config.episodes_per_cycle)]
@@ -115,13 +117,13 @@ def measure(collector: str, config: AgentConfig) -> dict:
     make_env = functools.partial(LeverPyBulletEnv, TaskConfig())
     clock, floor = PhysicsClock(make_env), Floor(config)
     swap = (
-        mock.patch.object(training, "make_collector", HandWrittenCollector)
+        mock.patch.object(loop, "make_collector", HandWrittenCollector)
         if collector == "hand-written"
         else contextlib.nullcontext()
     )
     with swap:
         start = time.perf_counter()
-        result = training.train(clock, config, on_epoch=floor, progress=False)
+        result = train(clock, config, on_epoch=floor, progress=False)
         wall = time.perf_counter() - start - floor.seconds
     floor.close()
     agent = result.agent

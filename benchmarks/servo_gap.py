@@ -28,7 +28,8 @@ from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.randomization import Dynamics, DynamicsRandomization
 from envs.task import TaskConfig
-from lever_flow.agent.train import Agent, held_out_seeds
+from lever_flow.agent.checkpoint import load_agent
+from lever_flow.agent.loop import held_out_seeds
 from lever_flow.episodes import run_episodes, summary
 
 ARM_ACTION = np.array([1.0, -1.0, 1.0])
@@ -82,7 +83,7 @@ def main() -> None:
     rows = {"pybullet": (lambda: LeverPyBulletEnv(task()))}
     for gain in args.gains:
         rows[f"mujoco servos x{gain:g}"] = lambda gain=gain: LeverMuJoCoEnv(stiffer_servos(gain))
-    agent = Agent.load(args.agent) if args.agent else None
+    agent = load_agent(args.agent) if args.agent else None
     seeds = held_out_seeds(agent.config.seed, args.episodes) if agent else []
 
     print(

@@ -33,9 +33,11 @@ from transfer import positive, pretrained_file
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import TaskConfig
+from lever_flow.agent.agent import adam
+from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import COLLECTOR_BACKENDS, AgentConfig, CollectorConfig
+from lever_flow.agent.loop import held_out_seeds, train
 from lever_flow.agent.networks import Actor, Critic
-from lever_flow.agent.train import adam, held_out_seeds, train
 from lever_flow.episodes import run_episodes, summary
 
 
@@ -245,7 +247,9 @@ def main() -> None:
         physics_ms = floor.physics_total(steps, clock) / steps * 1000
         args.save.mkdir(parents=True, exist_ok=True)
         # with its replay: a fine-tune can draw on the pretraining's episodes (upstream_replay_share)
-        result.agent.save(args.save / pretrained_file(seed, args.epochs, args.algorithm), include_replay=True)
+        save_checkpoint(
+            result.agent, args.save / pretrained_file(seed, args.epochs, args.algorithm), include_replay=True
+        )
         held_out = held_out_summary(make_env, result.agent, seed, args.eval_episodes)
         history = result.history
         runs.append(

@@ -27,7 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from envs import env_class
-from lever_flow.agent.train import Agent, held_out_seeds, train
+from lever_flow.agent.agent import Agent
+from lever_flow.agent.checkpoint import fine_tune_agent, load_agent, save_checkpoint
+from lever_flow.agent.loop import held_out_seeds, train
 from lever_flow.episodes import run_episodes, summary
 from lever_flow.workflow.loader import load_workflow
 from lever_flow.workflow.schema import TrainParams
@@ -93,7 +95,7 @@ def pretrained(seed: int, epochs: int, cache: Path) -> tuple[Path, float]:
     start = time.perf_counter()
     result = train(env_factory(params), params.agent, progress=True)
     cache.mkdir(parents=True, exist_ok=True)
-    result.agent.save(path, include_replay=True)
+    save_checkpoint(result.agent, path, include_replay=True)
     return path, time.perf_counter() - start
 
 
@@ -123,12 +125,12 @@ def main() -> None:
         if args.finetune_epochs is not None:
             overrides.append(f"agent.epochs={args.finetune_epochs}")
         finetune = stage_params("finetune", overrides)
-        results = {"zero-shot": held_out(Agent.load(checkpoint), finetune, args.eval_episodes)}
+        results = {"zero-shot": held_out(load_agent(checkpoint), finetune, args.eval_episodes)}
         seconds = {}
         for randomised in (False, True):
             params = stage_params("finetune", [*overrides, f"task.randomization.enabled={randomised}"])
             start = time.perf_counter()
-            agent = Agent.fine_tune_from(checkpoint, params.agent)
+            agent = fine_tune_agent(checkpoint, params.agent)
             agent = train(env_factory(params), params.agent, agent=agent, progress=False).agent
             name = f"fine-tuned {EVAL_ENVS[randomised]}"
             seconds[name] = round(time.perf_counter() - start, 1)

@@ -10,6 +10,7 @@ import weakref
 
 import numpy as np
 
+from envs import check_randomization
 from envs.lever_env import LeverEnv
 from envs.params import (
     ARM,
@@ -101,8 +102,7 @@ class PyBulletSim:
         self._initial = c.saveState()
 
     def reset(self, lever_position, heading, lever_angle, arm_joints, gripper, dynamics=None) -> None:
-        if dynamics is not None and dynamics.changes_physics:
-            raise ValueError("dynamics randomisation is available in the MuJoCo back-end, not in PyBullet")
+        check_randomization("pybullet", dynamics is not None and dynamics.changes_physics)
         c = self.client
         c.restoreState(self._initial)
         # PyBullet places a base by its centre of mass, not its URDF frame: shift by the COM offset

@@ -22,10 +22,10 @@ from lever_flow.recording import RERUN_APP_ID as RERUN_APP_ID  # re-exported: st
 from lever_flow.recording import STEP_TIMELINE as STEP_TIMELINE
 from lever_flow.recording import record_episode
 
-# where stages log their reviewed episodes: a train stage's evaluation, a deploy stage's episodes
-TEST_EPISODES_DIR = "test_episodes"
-DEPLOY_EPISODES_DIR = "episodes"
-RECORDINGS_DIR = "recordings"  # under an episode folder
+# a folder of reviewed episodes (where a stage logs it: lever_flow.workflow.artefacts) holds this index and
+# a recording per episode under RECORDINGS_DIR
+EPISODES_INDEX = "episodes.json"
+RECORDINGS_DIR = "recordings"
 
 
 def episode_file(index: int) -> str:
@@ -88,7 +88,7 @@ def log_episodes(records: list[EpisodeRecord], artifact_dir: str) -> dict[str, f
             writer.writerows(table)
         episodes = [{**row, "options": r.options} for row, r in zip(table, records)]
         metrics = summary(records)
-        (out / "episodes.json").write_text(json.dumps({"summary": metrics, "episodes": episodes}, indent=2))
+        (out / EPISODES_INDEX).write_text(json.dumps({"summary": metrics, "episodes": episodes}, indent=2))
         error_plot(records, out / "errors.png")
         trajectory_plot(records, out / "trajectory.png")
         mlflow.log_artifacts(workdir, artifact_path=artifact_dir)

@@ -20,8 +20,10 @@ from mlflow.entities import RunStatus
 
 from lever_flow import owners, stopping, tracking
 from lever_flow.tracking import ERROR_TAG
+from lever_flow.workflow import artefacts
 from lever_flow.workflow.engine import content_hash, error_line, run_workflow, stage_results
-from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError, load_workflow
+from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.loader import LoadedWorkflow, load_workflow
 
 EXECUTORS = ("local", "ray")
 SWEEP_TAG = tracking.tag("sweep")  # on the sweep run: what it sweeps
@@ -31,7 +33,6 @@ SEED_TAG = tracking.tag("seed")
 VARIANT_KEY_TAG = tracking.tag(
     "variant_key"
 )  # hash of its resolved workflow and the code: what a rerun reuses
-SUMMARY_DIR = "sweep"  # the sweep run's artefacts: summary.csv, summary.json, summary.png
 FINISHED, FAILED, KILLED = (
     RunStatus.to_string(s) for s in (RunStatus.FINISHED, RunStatus.FAILED, RunStatus.KILLED)
 )
@@ -508,14 +509,14 @@ def _log_summary(client: mlflow.MlflowClient, result: SweepResult, grid, seeds: 
                 "seeds": len(r.values),
             }
         )
-    client.log_text(result.run_id, out.getvalue(), f"{SUMMARY_DIR}/summary.csv")
+    client.log_text(result.run_id, out.getvalue(), f"{artefacts.SWEEP_DIR}/summary.csv")
     runs = [{**asdict(o), "variant": o.variant.label, "seed": o.variant.seed} for o in result.outcomes]
     document = {"grid": dict(grid), "seeds": seeds, "runs": runs, "summary": rows}
-    client.log_dict(result.run_id, document, f"{SUMMARY_DIR}/summary.json")
+    client.log_dict(result.run_id, document, f"{artefacts.SWEEP_DIR}/summary.json")
     for key, value in {"runs": len(result.outcomes), "runs_failed": len(result.failed)}.items():
         client.log_metric(result.run_id, key, value)
     if result.summary:
-        client.log_figure(result.run_id, summary_figure(result.summary), f"{SUMMARY_DIR}/summary.png")
+        client.log_figure(result.run_id, summary_figure(result.summary), f"{artefacts.SWEEP_DIR}/summary.png")
 
 
 def summary_figure(rows: list[SummaryRow]):

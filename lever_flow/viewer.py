@@ -5,7 +5,14 @@ from __future__ import annotations
 import mlflow
 
 from lever_flow import tracking
-from lever_flow.review import DEPLOY_EPISODES_DIR, RECORDINGS_DIR, TEST_EPISODES_DIR, recording_file
+from lever_flow.review import RECORDINGS_DIR, recording_file
+from lever_flow.workflow.artefacts import (
+    DEPLOY_EPISODES_DIR,
+    EXPLAIN_CHECKS,
+    EXPLAIN_DIR,
+    EXPLAIN_RECORDING,
+    TEST_EPISODES_DIR,
+)
 from lever_flow.workflow.engine import finished_stages
 
 EPISODE_DIRS = (DEPLOY_EPISODES_DIR, TEST_EPISODES_DIR)  # a stage's reviewed episodes, deploy's first
@@ -30,14 +37,12 @@ def _explanation(run_id: str) -> list[tuple[str, str]] | None:
     Rerun opens them as one), or None for a run of another kind."""
     if mlflow.get_run(run_id).data.tags.get(tracking.tag("kind")) != "explain":
         return None
-    from lever_flow.workflow.explain_stage import CHECKS, EXPLAIN_DIR, RECORDING
-
     try:
-        checks = mlflow.artifacts.load_dict(f"runs:/{run_id}/{EXPLAIN_DIR}/{CHECKS}")
+        checks = mlflow.artifacts.load_dict(f"runs:/{run_id}/{EXPLAIN_DIR}/{EXPLAIN_CHECKS}")
     except mlflow.exceptions.MlflowException:
         return None
     replay = f"{DEPLOY_EPISODES_DIR}/{recording_file(checks['explained_episode'])}"
-    return [(checks["deploy_run"], replay), (run_id, f"{EXPLAIN_DIR}/{RECORDING}")]
+    return [(checks["deploy_run"], replay), (run_id, f"{EXPLAIN_DIR}/{EXPLAIN_RECORDING}")]
 
 
 def find_recordings(run_id: str, stage: str | None = None, episode: int = 0) -> list[tuple[str, str]]:

@@ -14,9 +14,11 @@ from point_env import PointGoalEnv
 from tensordict import TensorDict
 
 from lever_flow.agent import exploration
+from lever_flow.agent.agent import make_agent
+from lever_flow.agent.checkpoint import checkpoint_state, fine_tune_agent, load_agent, save_checkpoint
 from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.loop import evaluate, train
 from lever_flow.agent.normalizer import Normalizer
-from lever_flow.agent.train import Agent, evaluate, make_agent, train
 
 TINY = AgentConfig(
     hidden_sizes=(64, 64),
@@ -167,8 +169,8 @@ def test_the_ddpg_targets_follow_the_soft_update_and_a_checkpoint_load(tmp_path)
     agent.target_updater.step()
     ours, torchrls = targets(agent)
     assert not torch.allclose(ours, before) and torch.allclose(ours, torchrls, atol=1e-6)
-    agent.save(tmp_path / "checkpoint.pt")
-    loaded = Agent.load(tmp_path / "checkpoint.pt")
+    save_checkpoint(agent, tmp_path / "checkpoint.pt")
+    loaded = load_agent(tmp_path / "checkpoint.pt")
     assert torch.allclose(targets(loaded)[0], ours, atol=1e-6)
 
 
@@ -236,24 +238,24 @@ def test_a_checkpoint_resumes_training_exactly(tmp_path):
     config = dataclasses.replace(TINY, epochs=2)
     straight = train(PointGoalEnv, config, progress=False)
     first = train(PointGoalEnv, dataclasses.replace(config, epochs=1), progress=False)
-    first.agent.save(tmp_path / "checkpoint.pt", include_replay=True)
+    save_checkpoint(first.agent, tmp_path / "checkpoint.pt", include_replay=True)
     # the straight run's config trains the checkpoint on to its end: the second epoch, exactly
-    resumed = train(PointGoalEnv, config, agent=Agent.load(tmp_path / "checkpoint.pt"), progress=False)
+    resumed = train(PointGoalEnv, config, agent=load_agent(tmp_path / "checkpoint.pt"), progress=False)
     assert [m.epoch for m in resumed.history] == [2]
     assert resumed.agent.epoch == 2 and resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)
     assert resumed.history[-1].success_rate == straight.history[-1].success_rate
-    resumed.agent.save(tmp_path / "checkpoint.pt")
-    assert Agent.load(tmp_path / "checkpoint.pt").config.epochs == 2  # what the run was trained to
+    save_checkpoint(resumed.agent, tmp_path / "checkpoint.pt")
+    assert load_agent(tmp_path / "checkpoint.pt").config.epochs == 2  # what the run was trained to
     # a run at its epochs already trains no further
-    done = train(PointGoalEnv, config, agent=Agent.load(tmp_path / "checkpoint.pt"), progress=False)
+    done = train(PointGoalEnv, config, agent=load_agent(tmp_path / "checkpoint.pt"), progress=False)
     assert done.history == [] and done.agent.updates == straight.agent.updates
 
 
 def test_a_save_interrupted_while_writing_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
     agent = make_agent(PointGoalEnv(), TINY)
-    agent.save(tmp_path / "agent.pt")
+    save_checkpoint(agent, tmp_path / "agent.pt")
     agent.epoch = 7
 
     def interrupted(self, data):  # Ctrl-C with half the file written
@@ -263,9 +265,9 @@ def test_a_save_interrupted_while_writing_leaves_the_previous_checkpoint(tmp_pat
 
     monkeypatch.setattr(Path, "write_bytes", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        agent.save(tmp_path / "agent.pt")
+        save_checkpoint(agent, tmp_path / "agent.pt")
     monkeypatch.undo()
-    assert Agent.load(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
+    assert load_agent(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
     assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]  # and nothing half-written beside it
 
 
@@ -284,12 +286,12 @@ def files_limited_to(size: int):
 
 def test_a_checkpoint_that_does_not_fit_on_the_disk_is_an_os_error_naming_it(tmp_path):
     agent = make_agent(PointGoalEnv(), TINY)
-    agent.save(tmp_path / "agent.pt")
+    save_checkpoint(agent, tmp_path / "agent.pt")
     agent.epoch = 7
     with files_limited_to(1000), pytest.raises(OSError, match="cannot write the checkpoint") as raised:
-        agent.save(tmp_path / "agent.pt")
+        save_checkpoint(agent, tmp_path / "agent.pt")
     assert raised.value.filename == str(tmp_path / "agent.pt")
-    assert Agent.load(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
+    assert load_agent(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
     assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]
 
 
@@ -319,10 +321,10 @@ def test_the_policy_artefact_maps_the_20_dim_state_and_exports():
 
 def test_a_fine_tune_draws_its_upstream_share_of_every_batch_from_the_upstream_replay(tmp_path):
     pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
-    pretrain.agent.save(tmp_path / "pretrain.pt", include_replay=True)
-    pretrain.agent.save(tmp_path / "no_replay.pt")
+    save_checkpoint(pretrain.agent, tmp_path / "pretrain.pt", include_replay=True)
+    save_checkpoint(pretrain.agent, tmp_path / "no_replay.pt")
     config = dataclasses.replace(TINY, epochs=1, upstream_replay_share=0.25)
-    agent = Agent.fine_tune_from(tmp_path / "pretrain.pt", config)
+    agent = fine_tune_agent(tmp_path / "pretrain.pt", config)
     assert agent.upstream_episodes.shape[0] == TINY.episodes_per_epoch
     # mark the upstream episodes: no action of the fine-tune's own can be 5
     agent.upstream_episodes.set("action", torch.full_like(agent.upstream_episodes.get("action"), 5.0))
@@ -333,24 +335,22 @@ def test_a_fine_tune_draws_its_upstream_share_of_every_batch_from_the_upstream_r
     from_upstream = (batches.get("action")[..., 0] == 5.0).sum(-1)
     assert from_upstream.tolist() == [32] * 6
     with pytest.raises(ValueError, match="no_replay.pt: upstream_replay_share=0.25 needs a checkpoint"):
-        Agent.fine_tune_from(tmp_path / "no_replay.pt", config)
+        fine_tune_agent(tmp_path / "no_replay.pt", config)
     with pytest.raises(ValueError, match="upstream_replay_share=1.0 must be in"):
         AgentConfig(upstream_replay_share=1.0)
 
 
 def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_path):
     pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
-    pretrain.agent.save(tmp_path / "pretrain.pt", include_replay=True)
+    save_checkpoint(pretrain.agent, tmp_path / "pretrain.pt", include_replay=True)
     config = dataclasses.replace(TINY, epochs=2, lr_actor=8e-4, lr_critic=8e-4, upstream_replay_share=0.5)
     straight = train(
-        PointGoalEnv, config, agent=Agent.fine_tune_from(tmp_path / "pretrain.pt", config), progress=False
+        PointGoalEnv, config, agent=fine_tune_agent(tmp_path / "pretrain.pt", config), progress=False
     )
     one = dataclasses.replace(config, epochs=1)
-    first = train(
-        PointGoalEnv, one, agent=Agent.fine_tune_from(tmp_path / "pretrain.pt", one), progress=False
-    )
-    first.agent.save(tmp_path / "finetune.pt", include_replay=True)
-    resumed = train(PointGoalEnv, config, agent=Agent.load(tmp_path / "finetune.pt"), progress=False)
+    first = train(PointGoalEnv, one, agent=fine_tune_agent(tmp_path / "pretrain.pt", one), progress=False)
+    save_checkpoint(first.agent, tmp_path / "finetune.pt", include_replay=True)
+    resumed = train(PointGoalEnv, config, agent=load_agent(tmp_path / "finetune.pt"), progress=False)
     assert resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)
@@ -364,7 +364,7 @@ class _Planted:
 
 
 def test_a_checkpoint_holding_objects_is_refused_in_one_line_and_runs_nothing(tmp_path, capsys):
-    from lever_flow.agent.train import CheckpointError, read_checkpoint
+    from lever_flow.agent.checkpoint import CheckpointError, read_checkpoint
 
     path = tmp_path / "agent.pt"
     torch.save({"config": {}, "planted": _Planted()}, path)
@@ -375,7 +375,7 @@ def test_a_checkpoint_holding_objects_is_refused_in_one_line_and_runs_nothing(tm
 
 
 def test_training_that_diverges_stops_in_one_line_before_the_policy_collects_again():
-    from lever_flow.agent.train import TrainingDiverged
+    from lever_flow.agent.agent import TrainingDiverged
 
     def poison(metrics, agent):  # as an exploding gradient leaves it: the critic's weights are NaN
         with torch.no_grad():
@@ -388,8 +388,24 @@ def test_training_that_diverges_stops_in_one_line_before_the_policy_collects_aga
 
 def test_a_checkpoint_saved_when_the_agent_owned_the_grasp_start_share_still_loads(tmp_path):
     agent = make_agent(PointGoalEnv(), TINY)
-    state = agent.state_dict()
+    state = checkpoint_state(agent)
     state["config"]["grasp_start_probability"] = 0.5  # what checkpoints held before TaskConfig owned it
     torch.save(state, tmp_path / "old.pt")
-    loaded = Agent.load(tmp_path / "old.pt")
+    loaded = load_agent(tmp_path / "old.pt")
     assert loaded.config == TINY and not hasattr(loaded.config, "grasp_start_probability")
+
+
+def test_loading_a_policy_for_inference_acts_as_saved_and_leaves_every_random_generator_as_it_was(tmp_path):
+    import random
+
+    from lever_flow.agent.checkpoint import load_policy
+
+    agent = make_agent(PointGoalEnv(), TINY)
+    save_checkpoint(agent, tmp_path / "agent.pt")
+    torch.manual_seed(5), np.random.seed(5), random.seed(5)
+    before = torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate()
+    policy = load_policy(tmp_path / "agent.pt")
+    after = torch.get_rng_state(), np.random.get_state()[1], random.getstate()
+    assert torch.equal(before[0], after[0]) and np.array_equal(before[1], after[1]) and before[2] == after[2]
+    states = torch.randn(8, agent.observation_size + agent.goal_size)
+    assert torch.equal(policy(states), agent.state_policy()(states))

@@ -38,8 +38,9 @@ def test_the_hand_written_loop_collects_what_torchrls_collector_does(monkeypatch
 
     from envs.pybullet_sim import LeverPyBulletEnv
     from envs.task import TaskConfig
+    from lever_flow.agent.agent import make_agent
     from lever_flow.agent.config import AgentConfig, CollectorConfig
-    from lever_flow.agent.train import as_episodes, make_agent, make_collector
+    from lever_flow.agent.loop import as_episodes, make_collector
 
     loop_floor = benchmark("loop_floor", monkeypatch)
     make_env = functools.partial(LeverPyBulletEnv, TaskConfig(grasp_start_probability=0.5, horizon=20))

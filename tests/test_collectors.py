@@ -9,11 +9,12 @@ import torch
 from point_env import PointGoalEnv
 from tensordict.nn import TensorDictModule
 
+from lever_flow.agent.agent import make_agent
 from lever_flow.agent.collectors import SeededCollector
 from lever_flow.agent.config import AgentConfig, CollectorConfig
 from lever_flow.agent.exploration import ExploringPolicy
 from lever_flow.agent.goal_env_batch import GoalEnvBatch
-from lever_flow.agent.train import as_episodes, make_agent, make_collector, train
+from lever_flow.agent.loop import as_episodes, make_collector, train
 
 EPISODES, HORIZON = 4, PointGoalEnv.horizon
 # no exploration: the workers' actions must then be exactly what the policy computes

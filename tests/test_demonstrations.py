@@ -15,10 +15,12 @@ from test_her import T, coded_episodes, exact_match
 from test_workflow import ROOT, assert_refused, client, runs_of
 from torch import nn
 
+from lever_flow.agent.agent import Agent, make_agent
+from lever_flow.agent.checkpoint import load_agent, save_checkpoint
 from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
 from lever_flow.agent.her import HindsightReplayBuffer
+from lever_flow.agent.loop import as_episodes, make_collector, train
 from lever_flow.agent.loss import DEMONSTRATION, HERDDPGLoss, HERTD3Loss
-from lever_flow.agent.train import Agent, as_episodes, make_agent, make_collector, train
 
 TINY = AgentConfig(
     hidden_sizes=(32, 32),
@@ -230,8 +232,8 @@ def test_a_checkpoint_trained_with_demonstrations_resumes_exactly(tmp_path):
     first = train(
         PointGoalEnv, dataclasses.replace(config, epochs=1), demonstrations=demonstrations, progress=False
     )
-    first.agent.save(tmp_path / "agent.pt", include_replay=True)
-    loaded = Agent.load(tmp_path / "agent.pt")
+    save_checkpoint(first.agent, tmp_path / "agent.pt", include_replay=True)
+    loaded = load_agent(tmp_path / "agent.pt")
     assert loaded.config.demonstrations == config.demonstrations and loaded.demonstration_replay is None
     resumed = train(PointGoalEnv, config, agent=loaded, demonstrations=demonstrations, progress=False)
     assert resumed.agent.updates == straight.agent.updates

@@ -8,7 +8,8 @@ import torch
 from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.task import PAPER_TEST_EPISODES, STATE_SIZE, TaskConfig
 from lever_flow.episodes import EpisodeRecord, run_episode, summary, wilson_interval
-from lever_flow.review import TEST_EPISODES_DIR, load_episodes, log_episodes
+from lever_flow.review import EPISODES_INDEX, load_episodes, log_episodes
+from lever_flow.workflow.artefacts import TEST_EPISODES_DIR
 
 
 class ConstantPolicy(torch.nn.Module):
@@ -52,7 +53,7 @@ def test_records_survive_saving_and_mlflow(records, tmp_path):
         assert np.array_equal(a.states, b.states) and np.array_equal(a.actions, b.actions)
         assert b.options["goal"] == PAPER_TEST_EPISODES[i]["goal"]
     artefacts = {a.path for a in mlflow.MlflowClient().list_artifacts(run.info.run_id, TEST_EPISODES_DIR)}
-    assert {f"{TEST_EPISODES_DIR}/steps.csv", f"{TEST_EPISODES_DIR}/episodes.json"} <= artefacts
+    assert {f"{TEST_EPISODES_DIR}/steps.csv", f"{TEST_EPISODES_DIR}/{EPISODES_INDEX}"} <= artefacts
 
 
 def test_the_summary_scores_each_start_kind_apart():

@@ -17,13 +17,16 @@ from mlflow.tracking import MlflowClient
 from envs.mujoco_sim import LeverMuJoCoEnv
 from envs.task import ACTION_NAMES, PAPER_TEST_EPISODES, STATE_NAMES, STATE_SIZE, TaskConfig
 from lever_flow import explain, tracking
+from lever_flow.agent.agent import Agent
+from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.train import Agent
 from lever_flow.episodes import run_episode
 from lever_flow.explain_rerun import entity_path
-from lever_flow.review import DEPLOY_EPISODES_DIR, RERUN_APP_ID, log_episodes, recording_id
-from lever_flow.workflow import engine, kinds
-from lever_flow.workflow.loader import WorkflowError, dump_workflow
+from lever_flow.review import RERUN_APP_ID, log_episodes, recording_id
+from lever_flow.workflow import artefacts, engine, kinds
+from lever_flow.workflow.artefacts import DEPLOY_EPISODES_DIR
+from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.loader import dump_workflow
 from lever_flow.workflow.schema import ExplainParams
 
 HORIZON = 20  # short episodes keep DeepExplainer (one backward per step and action) quick
@@ -131,10 +134,6 @@ WORKFLOW = {
 }
 
 
-class DeployStandIn(pydantic.BaseModel):
-    """Until the deploy stage (#7) lands: its kind, as the explain stage sees it (what it hands on)."""
-
-
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     """A workflow run whose deploy stage finished: five MuJoCo episodes of a policy whose actor is one
@@ -153,20 +152,14 @@ def store(tmp_path_factory):
         env.close()
         experiment = tracking.experiment_id(WORKFLOW["name"])
         with mlflow.start_run(experiment_id=experiment, run_name="train") as train:
-            agent.save(root / "agent.pt")
+            save_checkpoint(agent, root / "agent.pt")
             mlflow.log_artifact(str(root / "agent.pt"), "checkpoint")
         workflow_tags = {tracking.tag("workflow"): WORKFLOW["name"]}
         with mlflow.start_run(experiment_id=experiment, tags=workflow_tags) as parent:
-            mlflow.log_text(dump_workflow(WORKFLOW), engine.WORKFLOW_ARTEFACT)
+            mlflow.log_text(dump_workflow(WORKFLOW), artefacts.WORKFLOW)
             deploy_tags = {tracking.tag("stage"): "deploy", tracking.tag("policy_from"): train.info.run_id}
             with mlflow.start_run(experiment_id=experiment, nested=True, tags=deploy_tags) as deploy:
                 log_episodes(records, DEPLOY_EPISODES_DIR)
-        if "deploy" not in kinds.KINDS:
-            patch.setitem(
-                kinds.KINDS,
-                "deploy",
-                kinds.StageKind(DeployStandIn, "unused:unused", f"{DEPLOY_EPISODES_DIR}/episodes.json", True),
-            )
         yield {
             "root": root,
             "uri": uri,

@@ -7,8 +7,9 @@ import torch
 from point_env import PointGoalEnv
 from tensordict import TensorDict
 
+from lever_flow.agent.agent import reward_fn_of
 from lever_flow.agent.her import HindsightReplayBuffer
-from lever_flow.agent.train import as_episodes, reward_fn_of
+from lever_flow.agent.loop import as_episodes
 
 T = 10
 

@@ -19,8 +19,9 @@ from envs.params import ARM, END_EFFECTOR_LINK, LEVER
 from envs.task import PAPER_TEST_EPISODES, handle_position
 from lever_flow.episode_plots import gripper_changes
 from lever_flow.episodes import run_episode
-from lever_flow.review import TEST_EPISODES_DIR, log_episodes, recording_id
+from lever_flow.review import log_episodes, recording_id
 from lever_flow.scene import arm_poses, lever_poses, shapes
+from lever_flow.workflow.artefacts import TEST_EPISODES_DIR
 
 RERUN = Path(sys.executable).parent / "rerun"
 
@@ -128,3 +129,31 @@ def test_log_episodes_refuses_without_an_active_run_or_episodes(records):
         log_episodes(records[:1], TEST_EPISODES_DIR)
     with pytest.raises(ValueError, match="at least one episode"):
         log_episodes([], TEST_EPISODES_DIR)
+
+
+def test_a_deploy_stage_hands_on_the_index_its_review_writes():
+    from lever_flow.review import EPISODES_INDEX
+    from lever_flow.workflow import artefacts
+
+    assert artefacts.DEPLOY_EPISODES == f"{artefacts.DEPLOY_EPISODES_DIR}/{EPISODES_INDEX}"
+
+
+def test_finding_an_explain_runs_recordings_loads_neither_shap_nor_the_stage_runners(tmp_path):
+    check = f"""
+import sys, mlflow
+from lever_flow import tracking, viewer
+mlflow.set_tracking_uri("sqlite:///{tmp_path / "mlflow.db"}")
+with mlflow.start_run(tags={{tracking.tag("kind"): "explain"}}) as run:
+    pass
+try:
+    viewer.find_recordings(run.info.run_id)
+except viewer.RecordingNotFound:  # it has none: what matters is what looking for them loaded
+    pass
+"""
+    script = tmp_path / "look.py"
+    script.write_text(
+        check + "print(sorted(m for m in sys.modules if m.split('.')[0] in ('shap', 'numba') "
+        "or m.startswith('lever_flow.workflow.') and m.endswith('_stage')))\n"
+    )
+    looked = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path)
+    assert looked.stdout.strip().splitlines()[-1] == "[]", looked.stderr[-1500:]

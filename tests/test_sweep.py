@@ -13,7 +13,8 @@ import pytest
 from test_workflow import client, lever_flow, runs_of
 
 from lever_flow.sweep import NO_GRID, Variant, expand, parse_grid, split_values, sweep_overrides
-from lever_flow.workflow.loader import WorkflowError, load_workflow
+from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.loader import load_workflow
 
 # pretrain in a few seconds
 PRETRAIN = """\

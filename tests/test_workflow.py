@@ -264,8 +264,8 @@ def test_the_episodes_a_deploy_finished_before_it_stopped_are_logged_on_its_run(
     from envs.hardware.errors import HardwareError
     from lever_flow import tracking
     from lever_flow.workflow import deploy_stage, engine
+    from lever_flow.workflow.errors import WorkflowError
     from lever_flow.workflow.kinds import Upstream
-    from lever_flow.workflow.loader import WorkflowError
 
     error, raised = {
         "ctrl-c": (KeyboardInterrupt(), KeyboardInterrupt),
@@ -577,7 +577,8 @@ def test_an_empty_params_is_no_params_and_an_override_applies(tmp_path):
 
 
 def test_yaml_numbers_load_as_parameters_and_booleans_are_not_integers(tmp_path):
-    from lever_flow.workflow.loader import WorkflowError, load_workflow
+    from lever_flow.workflow.errors import WorkflowError
+    from lever_flow.workflow.loader import load_workflow
 
     workflow = tmp_path / "numbers.yaml"
     workflow.write_text(

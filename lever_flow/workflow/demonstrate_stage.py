@@ -15,12 +15,13 @@ from mlflow.data.numpy_dataset import NumpyDataset
 
 from envs import env_class
 from lever_flow import tracking
-from lever_flow.agent.train import demonstration_seeds
+from lever_flow.agent.loop import demonstration_seeds
 from lever_flow.demonstrations import Demonstrations, record
-from lever_flow.workflow.kinds import KINDS, Upstream
+from lever_flow.workflow import artefacts
+from lever_flow.workflow.kinds import Upstream
 from lever_flow.workflow.schema import DemonstrateParams
 
-OUTPUT = KINDS["demonstrate"].output  # the episodes, as ``Demonstrations.save`` writes them
+OUTPUT = artefacts.DEMONSTRATIONS
 DATASET_NAME = "demonstrations"
 
 

@@ -12,14 +12,13 @@ from envs.hardware.errors import HardwareError
 from envs.hardware.sim import hardware_env
 from envs.task import NonFiniteAction
 from lever_flow import review, tracking
-from lever_flow.agent.train import Agent
+from lever_flow.agent.checkpoint import load_policy
 from lever_flow.episodes import EpisodeRecord, run_episode
-from lever_flow.workflow.kinds import KINDS, Upstream, needed_upstream
-from lever_flow.workflow.loader import WorkflowError
+from lever_flow.workflow import artefacts
+from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.kinds import Upstream, needed_upstream
 from lever_flow.workflow.schema import DeployParams
 from lever_flow.workflow.train_stage import checkpoint_of
-
-EMULATOR_LOG = "emulator.log"  # what the emulator said (torque changes, faults), on the stage's run
 
 
 def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str, float]:
@@ -27,9 +26,9 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
     source = needed_upstream("deploy", upstream)
     with tempfile.TemporaryDirectory() as workdir:
         checkpoint = mlflow.artifacts.download_artifacts(
-            run_id=source.run_id, artifact_path=KINDS["train"].output, dst_path=workdir
+            run_id=source.run_id, artifact_path=artefacts.CHECKPOINT, dst_path=workdir
         )
-        policy = checkpoint_of(source.run_id, Agent.load, checkpoint).state_policy()
+        policy = checkpoint_of(source.run_id, load_policy, checkpoint)
     mlflow.set_tag(tracking.tag("policy_from"), source.run_id)
     hardware = params.hardware
     episodes = [{"lever_position": hardware.lever_position, **options} for options in params.episodes]
@@ -49,7 +48,7 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
             env.close()
     except BaseException as error:
         if records:  # a fault or Ctrl-C part-way: the episodes the arm finished stay reviewable
-            review.log_episodes(records, review.DEPLOY_EPISODES_DIR)
+            review.log_episodes(records, artefacts.DEPLOY_EPISODES_DIR)
         if isinstance(error, (HardwareError, NonFiniteAction)):
             # a failed torque-off is raised on the way out of the fault that led there: say both
             cause = None if error.__suppress_context__ else error.__context__
@@ -59,8 +58,8 @@ def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str
     finally:
         if emulator is not None:
             emulator.stop()
-            mlflow.log_text(emulator.log(), EMULATOR_LOG)
-    summary = review.log_episodes(records, review.DEPLOY_EPISODES_DIR)
+            mlflow.log_text(emulator.log(), artefacts.EMULATOR_LOG)
+    summary = review.log_episodes(records, artefacts.DEPLOY_EPISODES_DIR)
     metrics = {
         tracking.METRIC_DEPLOY_SUCCESS: summary["success_rate"],
         tracking.METRIC_DEPLOY_FINAL_ERROR: summary["final_error_mean"],

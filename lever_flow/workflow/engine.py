@@ -14,26 +14,10 @@ from mlflow.entities import RunStatus
 
 from lever_flow import owners, stopping, tracking
 from lever_flow.tracking import ERROR_TAG
+from lever_flow.workflow import artefacts
+from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError
 from lever_flow.workflow.kinds import KINDS, StageRunner, Upstream
-from lever_flow.workflow.loader import LoadedWorkflow, WorkflowError, dump_workflow
-
-WORKFLOW_ARTEFACT = "workflow.yaml"  # the resolved workflow, logged on the workflow run
-
-
-class StageFailed(WorkflowError):
-    """A stage's ``WorkflowError``, with the workflow run (marked FAILED) and the stage it stopped."""
-
-    def __init__(self, message: str, run_id: str, stage: str | None):
-        super().__init__(message)
-        self.run_id, self.stage = run_id, stage
-
-
-class Interrupted(KeyboardInterrupt):
-    """Ctrl-C, with the workflow run (marked KILLED) and the stage it stopped."""
-
-    def __init__(self, run_id: str, stage: str | None):
-        super().__init__()
-        self.run_id, self.stage = run_id, stage
+from lever_flow.workflow.loader import LoadedWorkflow, dump_workflow
 
 
 @dataclass
@@ -83,8 +67,6 @@ def _cached_run(experiment_id: str, stage: str, config_hash: str) -> str | None:
 
 
 def _stage_runner(kind: str) -> StageRunner:
-    if kind not in KINDS:
-        raise WorkflowError(f"stage kind {kind!r} is not available yet (its issue has not landed)")
     return KINDS[kind].load_runner()
 
 
@@ -197,7 +179,7 @@ def run_workflow(
     current = None  # the stage running
     try:
         if resume_run_id is None:
-            mlflow.log_text(dump_workflow(loaded.document), WORKFLOW_ARTEFACT)
+            mlflow.log_text(dump_workflow(loaded.document), artefacts.WORKFLOW)
         for name in order:
             stage = workflow.stages[name]
             params = loaded.stage_params(name)
@@ -345,10 +327,10 @@ def _logged_workflow(run_id: str, overrides: tuple[str, ...] = ()) -> LoadedWork
 
     from lever_flow.workflow.loader import load_workflow
 
-    shown = f"<workflow run {run_id}>/{WORKFLOW_ARTEFACT}"  # what messages should name
+    shown = f"<workflow run {run_id}>/{artefacts.WORKFLOW}"  # what messages should name
     with tempfile.TemporaryDirectory() as workdir:
         path = mlflow.artifacts.download_artifacts(
-            run_id=run_id, artifact_path=WORKFLOW_ARTEFACT, dst_path=workdir
+            run_id=run_id, artifact_path=artefacts.WORKFLOW, dst_path=workdir
         )
         try:
             loaded = load_workflow(path, overrides)

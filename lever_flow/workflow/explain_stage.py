@@ -13,20 +13,24 @@ import mlflow
 import numpy as np
 
 from lever_flow import explain, explain_plots, tracking
-from lever_flow.agent.train import Agent
+from lever_flow.agent.checkpoint import load_policy
+from lever_flow.agent.networks import StatePolicy
 from lever_flow.episodes import plain_json
 from lever_flow.explain_rerun import save_recording
-from lever_flow.review import DEPLOY_EPISODES_DIR, load_episodes, recording_id
-from lever_flow.workflow.kinds import KINDS, Upstream, needed_upstream
-from lever_flow.workflow.loader import WorkflowError
+from lever_flow.review import load_episodes, recording_id
+from lever_flow.workflow.artefacts import (
+    CHECKPOINT,
+    DEPLOY_EPISODES_DIR,
+    EXPLAIN_CHECKS,
+    EXPLAIN_DIR,
+    EXPLAIN_RECORDING,
+    SECOND_SHAP_VALUES,
+    SHAP_VALUES,
+)
+from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.kinds import Upstream, needed_upstream
 from lever_flow.workflow.schema import ExplainParams
 from lever_flow.workflow.train_stage import checkpoint_of
-
-OUTPUT = Path(KINDS["explain"].output)  # DeepExplainer's attributions, the artefact handed downstream
-EXPLAIN_DIR, SHAP_VALUES = OUTPUT.parent.as_posix(), OUTPUT.name
-SECOND_SHAP_VALUES = "shap_values_second.npz"  # the second estimator's (its name inside)
-RECORDING = "attributions.rrd"
-CHECKS = "checks.json"  # which deploy run and episode were explained, and the checks' figures
 
 
 def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[str, float]:
@@ -38,7 +42,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
     if train_run is None:
         raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
     with tempfile.TemporaryDirectory() as workdir:
-        policy = explain.explainable(_load_policy(train_run, workdir).state_policy())
+        policy = explain.explainable(_load_policy(train_run, workdir))
         background = np.concatenate([records[i].states[:-1] for i in background_episodes])
         states = records[params.explained_episode].states[:-1]  # the states the policy acted on
         with explain.torch_threads(params.torch_threads):
@@ -66,9 +70,9 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         out = Path(workdir) / EXPLAIN_DIR
         out.mkdir()
         _write_outputs(out, params, deep, second, correlation)
-        (out / CHECKS).write_text(json.dumps(plain_json(checks), indent=2))
+        (out / EXPLAIN_CHECKS).write_text(json.dumps(plain_json(checks), indent=2))
         episode = recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
-        save_recording(deep, out / RECORDING, episode)
+        save_recording(deep, out / EXPLAIN_RECORDING, episode)
         mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)  # all of it, once everything is written
     metrics = {tracking.METRIC_EXPLAIN_ADDITIVITY: deep.additivity_error}
     for action, values in agreement.items():
@@ -106,15 +110,15 @@ def _check_episodes(params: ExplainParams, run_id: str, count: int) -> list[int]
     return list(params.background_episodes)
 
 
-def _load_policy(train_run: str, workdir: str) -> Agent:
-    checkpoint = KINDS["train"].output
+def _load_policy(train_run: str, workdir: str) -> StatePolicy:
+    checkpoint = CHECKPOINT
     try:
         path = mlflow.artifacts.download_artifacts(
             run_id=train_run, artifact_path=checkpoint, dst_path=workdir
         )
     except mlflow.exceptions.MlflowException:
         raise WorkflowError(f"train run {train_run} (the deployed policy) has no {checkpoint}") from None
-    return checkpoint_of(train_run, Agent.load, path)
+    return checkpoint_of(train_run, load_policy, path)
 
 
 def _write_outputs(

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel
 
+from lever_flow.workflow import artefacts
+from lever_flow.workflow.errors import WorkflowError
 from lever_flow.workflow.schema import DemonstrateParams, DeployParams, ExplainParams, TrainParams
 
 
@@ -46,26 +48,26 @@ KINDS: dict[str, StageKind] = {
     "demonstrate": StageKind(
         DemonstrateParams,
         "lever_flow.workflow.demonstrate_stage:run_demonstrate_stage",
-        "demonstrations/episodes.npz",  # lever_flow.demonstrations.Demonstrations
+        artefacts.DEMONSTRATIONS,
         uses=(),  # the oracle needs nothing
     ),
     "train": StageKind(
         TrainParams,
         "lever_flow.workflow.train_stage:run_train_stage",
-        "checkpoint/agent.pt",
+        artefacts.CHECKPOINT,
         uses=("train", "demonstrate"),  # the policy it fine-tunes, the demonstrations it learns from
     ),
     "deploy": StageKind(
         DeployParams,
         "lever_flow.workflow.deploy_stage:run_deploy_stage",
-        output="episodes/episodes.json",
+        output=artefacts.DEPLOY_EPISODES,
         hardware=True,
         needs="train",  # the policy it deploys
     ),
     "explain": StageKind(
         ExplainParams,
         "lever_flow.workflow.explain_stage:run_explain_stage",
-        "explain/shap_values.npz",
+        f"{artefacts.EXPLAIN_DIR}/{artefacts.SHAP_VALUES}",
         needs="deploy",  # the episodes it explains
     ),
 }
@@ -91,7 +93,5 @@ def needed_upstream(kind: str, upstream: list[Upstream]) -> Upstream:
     """The upstream stage a stage of ``kind`` runs on: the first of the kind ``StageKind.needs`` says."""
     found = upstream_of_kind(upstream, KINDS[kind].needs)
     if found is None:  # the loader refuses such a workflow; a runner called on its own still says why
-        from lever_flow.workflow.loader import WorkflowError  # the loader imports this module
-
         raise WorkflowError(unmet_need(kind))
     return found

@@ -10,14 +10,11 @@ from typing import Any
 import pydantic
 import yaml
 
+from lever_flow.workflow.errors import WorkflowError
 from lever_flow.workflow.kinds import KINDS, unmet_need, unusable_need
 from lever_flow.workflow.schema import Workflow
 
 Key = tuple[str, ...]
-
-
-class WorkflowError(Exception):
-    """Bad input: a one-line message meant for the user."""
 
 
 @dataclass

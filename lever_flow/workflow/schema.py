@@ -20,32 +20,23 @@ from pydantic import (
     model_validator,
 )
 
+from envs import BACKENDS, check_randomization
 from envs.hardware.robot import HardwareConfig
 from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
 from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
+from lever_flow.workflow.errors import KeyedValueError
 
 StageKindName = Literal["demonstrate", "train", "deploy", "explain"]
-STAGE_KINDS: tuple[str, ...] = StageKindName.__args__
 
 
-class KeyedValueError(ValueError):
-    """A ValueError about one key inside the value validated (a stage's ``needs``, say): the loader
-    reports that key and its line."""
-
-    def __init__(self, key: tuple[str, ...], message: str):
-        super().__init__(message)
-        self.key = key
-
-
-Backend = Literal["pybullet", "mujoco"]
+Backend = Literal[tuple(BACKENDS)]  # the simulators envs/ offers
 
 
 def _check_randomisation(backend: str, task: TaskConfig) -> None:
-    if task.randomization.enabled and backend != "mujoco":  # the PyBullet env refuses it
-        raise KeyedValueError(
-            ("task", "randomization", "enabled"),
-            f"backend {backend} cannot randomise dynamics (backend mujoco can)",
-        )
+    try:
+        check_randomization(backend, task.randomization.enabled)
+    except ValueError as error:
+        raise KeyedValueError(("task", "randomization", "enabled"), str(error)) from None
 
 
 def _set_elsewhere(params: Any, group: tuple[str, ...], keys: tuple[str, ...], where: str) -> None:
@@ -77,7 +68,7 @@ class DemonstrateParams(BaseModel):
         return params
 
     @model_validator(mode="after")
-    def _randomises_in_mujoco(self) -> DemonstrateParams:
+    def _randomises_where_it_can(self) -> DemonstrateParams:
         _check_randomisation(self.backend, self.task)
         return self
 
@@ -109,7 +100,7 @@ class TrainParams(BaseModel):
         return params
 
     @model_validator(mode="after")
-    def _randomises_in_mujoco(self) -> TrainParams:
+    def _randomises_where_it_can(self) -> TrainParams:
         _check_randomisation(self.backend, self.task)
         return self
 

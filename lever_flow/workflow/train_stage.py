@@ -17,23 +17,16 @@ from mlflow.types import Schema, TensorSpec
 from envs import env_class
 from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow import tracking
-from lever_flow.agent.train import (
-    Agent,
-    CheckpointError,
-    EpochMetrics,
-    TrainingDiverged,
-    held_out_seeds,
-    train,
-)
+from lever_flow.agent.agent import Agent, TrainingDiverged
+from lever_flow.agent.checkpoint import CheckpointError, fine_tune_agent, load_agent, save_checkpoint
+from lever_flow.agent.loop import EpochMetrics, held_out_seeds, train
 from lever_flow.demonstrations import Demonstrations
 from lever_flow.episodes import run_episode, run_episodes, summary
-from lever_flow.review import TEST_EPISODES_DIR, log_episodes
-from lever_flow.workflow.kinds import KINDS, Upstream, upstream_of_kind
-from lever_flow.workflow.loader import WorkflowError
+from lever_flow.review import log_episodes
+from lever_flow.workflow import artefacts
+from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.kinds import Upstream, upstream_of_kind
 from lever_flow.workflow.schema import TrainParams
-
-CHECKPOINT = KINDS["train"].output  # artefact path of a train stage's checkpoint
-DEMONSTRATIONS = KINDS["demonstrate"].output  # ... and of a demonstrate stage's episodes
 
 
 def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, float]:
@@ -48,9 +41,9 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
         start_from = upstream_of_kind(upstream, "train")
         if start_from is not None:  # fine-tune: start from the upstream stage's policy and critic
             checkpoint = mlflow.artifacts.download_artifacts(
-                run_id=start_from.run_id, artifact_path=CHECKPOINT, dst_path=workdir
+                run_id=start_from.run_id, artifact_path=artefacts.CHECKPOINT, dst_path=workdir
             )
-            agent = checkpoint_of(start_from.run_id, Agent.fine_tune_from, checkpoint, config)
+            agent = checkpoint_of(start_from.run_id, fine_tune_agent, checkpoint, config)
             mlflow.set_tag(tracking.tag("init_from"), start_from.run_id)
             with contextlib.closing(make_env()) as env:
                 zero_shot = summary(run_episodes(env, agent.state_policy(), seeds))
@@ -59,9 +52,9 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
         if attempt is not None:  # this stage was stopped part-way before: on from its last epoch
             Path(workdir, "attempt").mkdir()
             local = mlflow.artifacts.download_artifacts(
-                run_id=attempt, artifact_path=CHECKPOINT, dst_path=str(Path(workdir, "attempt"))
+                run_id=attempt, artifact_path=artefacts.CHECKPOINT, dst_path=str(Path(workdir, "attempt"))
             )
-            agent = checkpoint_of(attempt, Agent.load, local)
+            agent = checkpoint_of(attempt, load_agent, local)
             mlflow.set_tag(tracking.tag("resumed_from"), attempt)
             print(f"resuming from epoch {agent.epoch} of run {attempt}", flush=True)
         demonstrations = None
@@ -71,7 +64,7 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
 
             recorded = Demonstrations.load(
                 mlflow.artifacts.download_artifacts(
-                    run_id=shown.run_id, artifact_path=DEMONSTRATIONS, dst_path=workdir
+                    run_id=shown.run_id, artifact_path=artefacts.DEMONSTRATIONS, dst_path=workdir
                 )
             )
             mlflow.log_input(demonstrations_dataset(recorded, shown.run_id), context="training")
@@ -97,8 +90,8 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             )
             # every epoch, with its replay, in the run: a stage stopped in any way (kill -9 too) goes on
             # from here when its workflow run is resumed
-            agent.save(path, include_replay=True)
-            mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
+            save_checkpoint(agent, path, include_replay=True)
+            mlflow.log_artifact(str(path), artifact_path=Path(artefacts.CHECKPOINT).parent.as_posix())
 
         try:
             result = train(
@@ -115,8 +108,8 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
         # with the replay: the checkpoint resumes exactly, and a fine-tune downstream draws on its episodes
         # (upstream_replay_share); log_epoch logged it already unless no epoch was left to train
         if not result.history:
-            agent.save(path, include_replay=True)
-            mlflow.log_artifact(str(path), artifact_path=Path(CHECKPOINT).parent.as_posix())
+            save_checkpoint(agent, path, include_replay=True)
+            mlflow.log_artifact(str(path), artifact_path=Path(artefacts.CHECKPOINT).parent.as_posix())
         log_policy(agent)
     policy = agent.state_policy()
     with contextlib.closing(make_env()) as env:
@@ -124,7 +117,7 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
         # the paper's test episodes fix the initial conditions; the seed fixes any randomised dynamics
         test = [run_episode(env, policy, seed=i, options=o) for i, o in enumerate(PAPER_TEST_EPISODES)]
     mlflow.log_metrics({tracking.EVAL_PREFIX + k: v for k, v in held_out.items()}, step=agent.epoch)
-    test_summary = log_episodes(test, TEST_EPISODES_DIR)
+    test_summary = log_episodes(test, artefacts.TEST_EPISODES_DIR)
     mlflow.log_metrics({tracking.TEST_PREFIX + k: v for k, v in test_summary.items()}, step=agent.epoch)
     return {tracking.METRIC_EVAL_SUCCESS: held_out["success_rate"]}
 
@@ -158,8 +151,11 @@ def interrupted_attempt() -> str | None:
     )
     client = mlflow.MlflowClient()
     for run in earlier:
-        logged = {a.path for a in client.list_artifacts(run.info.run_id, Path(CHECKPOINT).parent.as_posix())}
-        if CHECKPOINT in logged:
+        logged = {
+            a.path
+            for a in client.list_artifacts(run.info.run_id, Path(artefacts.CHECKPOINT).parent.as_posix())
+        }
+        if artefacts.CHECKPOINT in logged:
             return run.info.run_id
     return None
 
@@ -174,7 +170,7 @@ def log_policy(agent: Agent) -> None:
     """The policy artefact as an MLflow model (torch.export, dynamic batch: the example has two rows)."""
     mlflow.pytorch.log_model(
         agent.state_policy(),
-        name="policy",
+        name=artefacts.POLICY_MODEL,
         signature=POLICY_SIGNATURE,
         input_example=torch.zeros(2, STATE_SIZE),
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],

@@ -1,0 +1,185 @@
+"""The DDPG + HER agent: networks, normalisers, loss, optimisers, replays and counters, and one gradient step
+on a batch drawn from its replays. It reads and writes no files: ``checkpoint.py`` saves and loads it."""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+
+import gymnasium as gym
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.objectives import SoftUpdate
+
+from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.her import HindsightReplayBuffer
+from lever_flow.agent.loss import DEMONSTRATION, HERDDPGLoss, HERTD3Loss
+from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
+from lever_flow.agent.normalizer import Normalizer
+
+
+def reward_fn_of(env: gym.Env) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The env's own vectorised ``compute_reward``, on tensors, shaped [..., 1] for TorchRL."""
+
+    def reward(achieved: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+        values = env.unwrapped.compute_reward(achieved.numpy(), desired.numpy(), None)
+        return torch.as_tensor(values, dtype=torch.float32).unsqueeze(-1)
+
+    return reward
+
+
+def adam(parameters, lr: float) -> torch.optim.Adam:
+    """The optimiser of actor and critic: Adam, fused (one kernel for all parameters; on the CPU PyTorch
+    otherwise loops over them one by one)."""
+    return torch.optim.Adam(parameters, lr, fused=True)
+
+
+class Agent:
+    """Networks, normalisers, loss, optimisers, replay and counters: everything training needs to resume."""
+
+    def __init__(
+        self, config: AgentConfig, observation_size: int, goal_size: int, action_size: int, horizon: int
+    ):
+        self.config, self.horizon = config, horizon
+        self.observation_size, self.goal_size, self.action_size = observation_size, goal_size, action_size
+        self.observation_normalizer = Normalizer(observation_size, config.norm_clip, config.norm_eps)
+        self.goal_normalizer = Normalizer(goal_size, config.norm_clip, config.norm_eps)
+        self.actor = Actor(observation_size, goal_size, action_size, config.hidden_sizes)
+        self.critic = Critic(observation_size, goal_size, action_size, config.hidden_sizes)
+        actor_module = TensorDictModule(
+            self.actor, in_keys=["observation", "desired_goal"], out_keys=["action"]
+        )
+        critic_module = TensorDictModule(
+            self.critic, in_keys=["observation", "desired_goal", "action"], out_keys=["state_action_value"]
+        )
+        if config.algorithm == "td3":
+            self.loss = HERTD3Loss(actor_module, critic_module, config)
+            critic_params = self.loss.qvalue_network_params
+        else:
+            self.loss = HERDDPGLoss(actor_module, critic_module, config)
+            critic_params = self.loss.value_network_params
+        self.target_updater = SoftUpdate(self.loss, eps=config.polyak)
+        self.actor_optimizer = adam(self.loss.actor_network_params.values(True, True), config.lr_actor)
+        self.critic_optimizer = adam(critic_params.values(True, True), config.lr_critic)
+        self.replay_generator = torch.Generator().manual_seed(config.seed)
+        self.replay: HindsightReplayBuffer | None = None  # made by train(), which knows the env's reward
+        self.saved_episodes: TensorDictBase | None = None  # a checkpoint's replay, until train() refills
+        # fine-tuning: the upstream stage's episodes, drawn from at config.upstream_replay_share; held as
+        # loaded until train() puts them in their own replay
+        self.upstream_replay: HindsightReplayBuffer | None = None
+        self.upstream_episodes: TensorDictBase | None = None
+        # learning from demonstrations: the demonstrate stage's episodes, drawn from at
+        # config.demonstrations.batch_share; train() puts them in a replay of their own size that nothing
+        # else writes to (not in checkpoints: the stage hands them to train() again on a resume)
+        self.demonstration_replay: HindsightReplayBuffer | None = None
+        self.epoch = self.env_steps = self.updates = self.episodes = 0
+
+    @property
+    def policy(self) -> GoalPolicy:
+        """Raw (observation, goal) -> action, deterministic; shares its weights with training."""
+        return GoalPolicy(self.observation_normalizer, self.goal_normalizer, self.loss.actor_network.module)
+
+    def state_policy(self) -> StatePolicy:
+        """The policy artefact: 20-dim state -> 4-dim action, an independent copy."""
+        return StatePolicy(copy.deepcopy(self.policy), self.observation_size).eval()
+
+    def normalize(self, batch: TensorDictBase) -> TensorDictBase:
+        for prefix in ((), ("next",)):
+            batch.set(
+                (*prefix, "observation"), self.observation_normalizer(batch.get((*prefix, "observation")))
+            )
+            batch.set((*prefix, "desired_goal"), self.goal_normalizer(batch.get((*prefix, "desired_goal"))))
+        return batch
+
+    def batch_rows(self, batch_size: int) -> tuple[int, int, int]:
+        """Rows of every batch from the agent's own replay, the upstream stage's and the demonstrations."""
+        return self.config.batch_rows(
+            batch_size,
+            upstream=self.upstream_replay is not None,
+            demonstrations=self.demonstration_replay is not None,
+        )
+
+    def sample(self, batches: int, batch_size: int) -> TensorDictBase:
+        """``batches`` normalised batches of relabelled transitions, [batches, batch_size]: each with its
+        ``upstream_replay_share`` from the upstream stage's replay when fine-tuning, and its
+        ``demonstrations.batch_share`` from the demonstrations (marked ``DEMONSTRATION``) when it has them;
+        own rows first, then the upstream's, then the demonstrations'."""
+        own, upstream, demonstrated = self.batch_rows(batch_size)
+        parts = [self.replay.sample(batches * own).reshape(batches, own)]
+        if upstream:
+            parts.append(self.upstream_replay.sample(batches * upstream).reshape(batches, upstream))
+        if demonstrated:
+            shown = self.demonstration_replay.sample(batches * demonstrated).reshape(batches, demonstrated)
+            for part in parts:
+                part.set(DEMONSTRATION, torch.zeros(part.shape, dtype=torch.bool))
+            parts.append(shown.set(DEMONSTRATION, torch.ones(shown.shape, dtype=torch.bool)))
+        drawn = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+        return self.normalize(drawn)
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One gradient step of the critic (and, unless TD3 delays it, the actor) on a normalised batch."""
+        self.critic_optimizer.zero_grad()
+        self.actor_optimizer.zero_grad()
+        update_actor = self.config.algorithm == "ddpg" or self.updates % self.config.td3_actor_delay == 0
+        if update_actor:
+            losses = self.loss(batch)
+            critic_loss, actor_loss = losses[self.loss.value_loss_key], losses["loss_actor"]
+            (critic_loss + actor_loss).backward()  # disjoint parameters: one backward serves both
+            self.actor_optimizer.step()
+        else:
+            critic_loss, info = self.loss.value_loss(batch)
+            critic_loss.backward()
+            losses = {"q_mean": info["pred_value"][0].mean()}
+        self.critic_optimizer.step()
+        self.updates += 1
+        out = {"critic_loss": float(critic_loss.detach()), "q_mean": float(losses["q_mean"])}
+        if update_actor:
+            out["actor_loss"] = float(actor_loss.detach())
+            if "bc_loss" in losses.keys():  # the batch had demonstration rows
+                out["bc_loss"] = float(losses["bc_loss"])
+                out["bc_filter_rate"] = float(losses["bc_filter_rate"])
+        return out
+
+    def load_networks(self, state: dict) -> None:
+        """The actor, the critic, their targets and the normalisers from a checkpoint's ``state``."""
+        self.loss.load_state_dict(state["loss"])  # actor, critic and their targets
+        self.observation_normalizer.load_state_dict(state["observation_normalizer"])
+        self.goal_normalizer.load_state_dict(state["goal_normalizer"])
+
+
+class TrainingDiverged(ValueError):
+    """A loss that is no longer a number: the networks hold NaN or infinities."""
+
+
+def check_finite(losses: dict, agent: Agent) -> None:
+    """``TrainingDiverged`` unless every loss of the last update is finite."""
+    bad = {name: float(value) for name, value in losses.items() if not math.isfinite(float(value))}
+    if bad:
+        said = ", ".join(f"{name} {value}" for name, value in bad.items())
+        raise TrainingDiverged(
+            f"training diverged in epoch {agent.epoch + 1} ({said}): try lower learning rates; no policy "
+            "of it is kept"
+        )
+
+
+def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
+    spaces = env.observation_space
+    return Agent(
+        config,
+        spaces["observation"].shape[0],
+        spaces["desired_goal"].shape[0],
+        env.action_space.shape[0],
+        env.unwrapped.horizon,
+    )
+
+
+def make_replay(agent: Agent, env: gym.Env, size: int | None = None) -> HindsightReplayBuffer:
+    return HindsightReplayBuffer(
+        size or agent.config.buffer_size,
+        agent.horizon,
+        reward_fn_of(env),
+        agent.config.relabel_ratio,
+        agent.replay_generator,
+    )

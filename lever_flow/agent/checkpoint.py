@@ -1,0 +1,196 @@
+"""Checkpoints: an agent saved whole (networks, optimisers, counters, random generators, and its replay if
+asked) as tensors and plain values only, loaded to resume or fine-tune, or read for its policy alone."""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import random
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from lever_flow.agent.agent import Agent
+from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.networks import StatePolicy
+
+AGENT_SETTINGS = frozenset(f.name for f in fields(AgentConfig))
+
+
+class CheckpointError(ValueError):
+    """A file that is not a lever-flow checkpoint."""
+
+
+CHECKPOINT_KEYS = ("config", "sizes", "loss", "observation_normalizer", "goal_normalizer")
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The state ``save_checkpoint`` wrote to ``path``; a ``CheckpointError`` naming the file if it is not
+    one."""
+    if not Path(path).is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:  # tensors and plain values only: a checkpoint from a shared store never runs code
+        state = torch.load(path, weights_only=True)
+    except pickle.UnpicklingError as error:
+        if "Unsupported global" not in str(error):  # not a pickle of objects: not a checkpoint at all
+            raise CheckpointError(f"{path}: not a lever-flow checkpoint (UnpicklingError)") from None
+        # objects beyond tensors and plain values: planted, or written before checkpoints were plain
+        raise CheckpointError(
+            f"{path}: holds objects other than tensors and plain values, which are not loaded (a checkpoint "
+            "written by lever-flow before 2026-12-17 does too: train it again to re-create it)"
+        ) from None
+    except Exception as error:  # the unpickler fails on other files with whatever it met first
+        raise CheckpointError(f"{path}: not a lever-flow checkpoint ({type(error).__name__})") from None
+    missing = [key for key in CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not a lever-flow checkpoint (it has no {', '.join(missing)})")
+    return state
+
+
+def numpy_rng_to_plain(state: tuple) -> dict:
+    """numpy's legacy RNG state (its key array is no plain value) as plain values and a tensor."""
+    name, keys, position, has_gauss, cached = state
+    return {
+        "name": name,
+        "keys": torch.from_numpy(keys.astype(np.int64)),
+        "position": int(position),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached),
+    }
+
+
+def numpy_rng_from_plain(plain: dict) -> tuple:
+    keys = plain["keys"].numpy().astype(np.uint32)
+    return plain["name"], keys, plain["position"], plain["has_gauss"], plain["cached_gaussian"]
+
+
+def episodes_from_plain(plain: dict | None) -> TensorDictBase | None:
+    """Episodes [n, horizon] from the nested dict of tensors a checkpoint holds them as."""
+    if plain is None:
+        return None
+    first = plain
+    while isinstance(first, dict):
+        first = next(iter(first.values()))
+    return TensorDict(plain, batch_size=first.shape[:2])
+
+
+def checkpoint_state(agent: Agent, include_replay: bool = False) -> dict:
+    """Everything ``agent`` needs to resume, as tensors and plain values (what ``read_checkpoint`` accepts);
+    with ``include_replay``, its replay and its upstream stage's too."""
+    state = {
+        "config": asdict(agent.config),
+        "sizes": (agent.observation_size, agent.goal_size, agent.action_size, agent.horizon),
+        "loss": agent.loss.state_dict(),  # actor, critic and their targets
+        "observation_normalizer": agent.observation_normalizer.state_dict(),
+        "goal_normalizer": agent.goal_normalizer.state_dict(),
+        "actor_optimizer": agent.actor_optimizer.state_dict(),
+        "critic_optimizer": agent.critic_optimizer.state_dict(),
+        "counters": {
+            "epoch": agent.epoch,
+            "env_steps": agent.env_steps,
+            "updates": agent.updates,
+            "episodes": agent.episodes,
+        },
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "replay": agent.replay_generator.get_state(),
+            "numpy": numpy_rng_to_plain(np.random.get_state()),
+            "python": random.getstate(),  # a tuple of ints: plain
+        },
+    }
+    if include_replay and agent.replay is not None:
+        state["replay"] = agent.replay.episodes().to_dict()
+    if include_replay and agent.upstream_replay is not None:
+        state["upstream_replay"] = agent.upstream_replay.episodes().to_dict()
+    return state
+
+
+def restore(agent: Agent, state: dict) -> None:
+    """``agent`` as ``checkpoint_state`` saw it, its random generators (and the process's) included."""
+    agent.load_networks(state)
+    agent.actor_optimizer.load_state_dict(state["actor_optimizer"])
+    agent.critic_optimizer.load_state_dict(state["critic_optimizer"])
+    for name, value in state["counters"].items():
+        setattr(agent, name, value)
+    torch.set_rng_state(state["rng"]["torch"])
+    agent.replay_generator.set_state(state["rng"]["replay"])
+    np.random.set_state(numpy_rng_from_plain(state["rng"]["numpy"]))
+    random.setstate(state["rng"]["python"])
+    agent.saved_episodes = episodes_from_plain(state.get("replay"))
+    agent.upstream_episodes = episodes_from_plain(state.get("upstream_replay"))
+
+
+def save_checkpoint(agent: Agent, path: str | Path, include_replay: bool = False) -> None:
+    """Write the checkpoint whole or not at all: a Ctrl-C while writing leaves the previous one."""
+    path = Path(path)
+    partial = path.with_name(f".{path.name}.partial")
+    # serialised in memory first: torch's own file writer reports a full disk as a cryptic RuntimeError
+    serialised = io.BytesIO()
+    torch.save(checkpoint_state(agent, include_replay), serialised)
+    try:
+        partial.write_bytes(serialised.getbuffer())
+        os.replace(partial, path)
+    except OSError as error:
+        raise OSError(error.errno, f"cannot write the checkpoint: {error.strerror}", str(path)) from None
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def load_agent(path: str | Path, config: AgentConfig | None = None) -> Agent:
+    """The agent a checkpoint saved, to train on: it resumes the random generators of the process too."""
+    state = read_checkpoint(path)
+    agent = Agent(config or _saved_config(state), *state["sizes"])
+    restore(agent, state)
+    return agent
+
+
+def _saved_config(state: dict) -> AgentConfig:
+    # a checkpoint saved before grasp_start_probability moved to the task's config still holds it
+    saved = {k: v for k, v in state["config"].items() if k in AGENT_SETTINGS}
+    return AgentConfig(**{**saved, "hidden_sizes": tuple(saved["hidden_sizes"])})
+
+
+def load_policy(path: str | Path) -> StatePolicy:
+    """The policy artefact of a checkpoint (state -> action), for inference, leaving the process's random
+    generators as they were (building the networks draws initial weights; the saved ones replace them)."""
+    state = read_checkpoint(path)
+    with torch.random.fork_rng(devices=[]):
+        agent = Agent(_saved_config(state), *state["sizes"])
+    agent.load_networks(state)
+    return agent.state_policy()
+
+
+def fine_tune_agent(path: str | Path, config: AgentConfig) -> Agent:
+    """A new agent that starts from a checkpoint's networks, targets and normalisers, with fresh
+    optimisers at ``config``'s learning rates, an empty replay buffer and its own counters; with
+    ``config.upstream_replay_share`` it also draws on the checkpoint's replay."""
+    state = read_checkpoint(path)
+    agent = Agent(config, *state["sizes"])
+    agent.load_networks(state)
+    if config.upstream_replay_share > 0:
+        if "replay" not in state:
+            raise ValueError(
+                f"{path}: upstream_replay_share={config.upstream_replay_share} needs a checkpoint "
+                "saved with its replay buffer, and this one has none"
+            )
+        agent.upstream_episodes = episodes_from_plain(state["replay"])
+    return agent
+
+
+# Settings a run may change between its checkpoints: how long it trains and on how many threads.
+RESUMABLE_CHANGES = ("epochs", "torch_threads")
+
+
+def check_resumable(trained: AgentConfig, config: AgentConfig) -> None:
+    """ValueError unless ``config`` trains on what ``trained`` made, changing only ``RESUMABLE_CHANGES``."""
+    for name in (f.name for f in fields(trained)):
+        now, then = getattr(config, name), getattr(trained, name)
+        if name not in RESUMABLE_CHANGES and now != then:
+            raise ValueError(
+                f"{name}={now!r}: the agent was trained with {name}={then!r}; training "
+                f"on may change only {' and '.join(RESUMABLE_CHANGES)} (fine-tuning starts afresh from it)"
+            )

@@ -1,0 +1,29 @@
+"""Every artefact path of a workflow's runs, relative to a run's artefact root: what stages write and what
+downstream stages, ``lever-flow view`` and the benchmarks read. (Inside a folder of reviewed episodes,
+``review.py`` owns the layout: its index, its recordings.) Plain strings: importing this loads nothing."""
+
+WORKFLOW = "workflow.yaml"  # the resolved workflow, overrides applied, on the workflow run
+
+# a train stage: the agent whole (networks, optimisers, counters, replay), and its policy as an MLflow model
+CHECKPOINT = "checkpoint/agent.pt"
+POLICY_MODEL = "policy"
+TEST_EPISODES_DIR = "test_episodes"  # the paper's five test episodes, reviewed
+
+DEMONSTRATIONS = "demonstrations/episodes.npz"  # a demonstrate stage's (``Demonstrations.save``)
+
+# a deploy stage: its episodes, reviewed, with review.py's index of them (tests check the two agree); and
+# what the emulator said (torque changes, faults)
+DEPLOY_EPISODES_DIR = "episodes"
+DEPLOY_EPISODES = f"{DEPLOY_EPISODES_DIR}/episodes.json"
+EMULATOR_LOG = "emulator.log"
+
+# an explain stage's folder: DeepExplainer's attributions (handed downstream), the second estimator's, the
+# Rerun recording of the attributions, and which deploy run and episode were explained with the checks'
+# figures
+EXPLAIN_DIR = "explain"
+SHAP_VALUES = "shap_values.npz"
+SECOND_SHAP_VALUES = "shap_values_second.npz"
+EXPLAIN_RECORDING = "attributions.rrd"
+EXPLAIN_CHECKS = "checks.json"
+
+SWEEP_DIR = "sweep"  # a sweep run's summary.csv, summary.json and summary.png

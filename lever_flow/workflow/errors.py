@@ -1,0 +1,33 @@
+"""Every error of the workflow engine: bad input for the user (``WorkflowError``, and ``KeyedValueError``
+inside validation), a stage that failed and a workflow that was stopped (each with the run they marked)."""
+
+from __future__ import annotations
+
+
+class WorkflowError(Exception):
+    """Bad input: a one-line message meant for the user."""
+
+
+class KeyedValueError(ValueError):
+    """A ValueError about one key inside the value validated (a stage's ``needs``, say): the loader
+    reports that key and its line."""
+
+    def __init__(self, key: tuple[str, ...], message: str):
+        super().__init__(message)
+        self.key = key
+
+
+class StageFailed(WorkflowError):
+    """A stage's ``WorkflowError``, with the workflow run (marked FAILED) and the stage it stopped."""
+
+    def __init__(self, message: str, run_id: str, stage: str | None):
+        super().__init__(message)
+        self.run_id, self.stage = run_id, stage
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with the workflow run (marked KILLED) and the stage it stopped."""
+
+    def __init__(self, run_id: str, stage: str | None):
+        super().__init__()
+        self.run_id, self.stage = run_id, stage
