@@ -109,6 +109,16 @@ VARIANTS = {
         "penalty pulls it to 0, its open/close switch)",
         {"epochs": 10, "gripper_action_l2": 0.0, "demonstrations": {"episodes": 1000, "batch_share": 0.5}},
     ),
+    "demos1000_share50_unpenalised": Variant(
+        "demos1000_share50 without the action penalty (the paper's lambda = 1 holds the actions near 0, "
+        "still at home, where the critic's gradient is flat)",
+        {
+            "epochs": 10,
+            "action_l2": 0.0,
+            "gripper_action_l2": 0.0,
+            "demonstrations": {"episodes": 1000, "batch_share": 0.5},
+        },
+    ),
     "demos_updates80_bc10": Variant(
         "demos, cloning weighted 10, 80 updates a cycle",
         {"epochs": 10, "updates_per_cycle": 80, "demonstrations": {"bc_weight": 10.0}},
