@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 from typer.core import TyperGroup
 
-from envs import BACKENDS, check_randomization
+from envs import BACKENDS
 from lever_flow import stopping
 
 
@@ -47,7 +47,8 @@ class Start(StrEnum):
 
 
 Backend = StrEnum("Backend", {name: name for name in BACKENDS})  # the simulators envs/ offers
-RANDOMIZING = ", ".join(name for name, backend in BACKENDS.items() if backend.randomizes)
+RANDOMIZING = tuple(name for name, backend in BACKENDS.items() if backend.randomizes)
+RANDOMIZING_ONLY = f"({', '.join(RANDOMIZING)} only)"  # for --randomize's help
 
 
 @app.callback()
@@ -64,7 +65,7 @@ def oracle(
     ] = Start.home,
     backend: Annotated[Backend, typer.Option(help="Simulator to run in.")] = Backend.pybullet,
     randomize: Annotated[
-        bool, typer.Option(help=f"Randomise the lever and servo dynamics per episode ({RANDOMIZING} only).")
+        bool, typer.Option(help=f"Randomise the lever and servo dynamics per episode {RANDOMIZING_ONLY}.")
     ] = False,
     gui: Annotated[bool, typer.Option(help="Show the simulator's window (needs a display).")] = False,
 ) -> None:
@@ -123,7 +124,7 @@ def train(
         Algorithm | None, typer.Option(help="DDPG as in the paper, or TD3 (default: ddpg).")
     ] = None,
     lr: Annotated[float | None, typer.Option(help="Actor and critic learning rate (default: 1e-3).")] = None,
-    randomize: Annotated[bool, typer.Option(help=f"Dynamics randomisation ({RANDOMIZING} only).")] = False,
+    randomize: Annotated[bool, typer.Option(help=f"Dynamics randomisation {RANDOMIZING_ONLY}.")] = False,
     checkpoint: Annotated[
         str, typer.Option(help="Where to write the checkpoint after every epoch.")
     ] = "agent.pt",
@@ -232,13 +233,9 @@ DefaultTrackingUri = Annotated[
 
 
 def _check_randomization(backend: Backend, randomize: bool) -> None:
-    try:
-        check_randomization(backend.value, randomize)
-    except ValueError:  # said short: Typer's box is 80 columns wide
-        needed = " or ".join(RANDOMIZING.split(", "))
-        raise typer.BadParameter(
-            f"dynamics randomisation needs --backend {needed}", param_hint="--randomize"
-        ) from None
+    if randomize and backend.value not in RANDOMIZING:  # said short: Typer's box is 80 columns wide
+        needed = " or ".join(RANDOMIZING)
+        raise typer.BadParameter(f"dynamics randomisation needs --backend {needed}", param_hint="--randomize")
 
 
 def _fail(message: str) -> None:

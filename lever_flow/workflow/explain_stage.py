@@ -111,13 +111,12 @@ def _check_episodes(params: ExplainParams, run_id: str, count: int) -> list[int]
 
 
 def _load_policy(train_run: str, workdir: str) -> StatePolicy:
-    checkpoint = CHECKPOINT
     try:
         path = mlflow.artifacts.download_artifacts(
-            run_id=train_run, artifact_path=checkpoint, dst_path=workdir
+            run_id=train_run, artifact_path=CHECKPOINT, dst_path=workdir
         )
     except mlflow.exceptions.MlflowException:
-        raise WorkflowError(f"train run {train_run} (the deployed policy) has no {checkpoint}") from None
+        raise WorkflowError(f"train run {train_run} (the deployed policy) has no {CHECKPOINT}") from None
     return checkpoint_of(train_run, load_policy, path)
 
 
