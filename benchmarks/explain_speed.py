@@ -7,8 +7,8 @@ The policy has the paper's network sizes (actor 20-256-256-256-4, normalisers in
 weights; five MuJoCo episodes of it give the states: four are the background (400 states), the first is
 explained, as in the explain stage. DeepExplainer is timed at each of ``--threads`` torch threads (the
 stage uses ``ExplainParams.torch_threads``). Times are wall clock, medians over rounds; the first
-PermutationExplainer call is reported apart (it compiled shap's numba kernels, ~6 s, until lever_flow.explain
-imported shap with them as plain Python).
+PermutationExplainer call is reported apart (it compiled shap's numba kernels, ~6 s, until
+lever_flow.explain.attributions imported shap with them as plain Python).
 Target (issue #8): DeepExplainer under 10 s. Prints a table and a final JSON line.
 """
 
@@ -21,13 +21,13 @@ import time
 
 import numpy as np
 import torch
+from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
+from lever_flow.envs.task import PAPER_TEST_EPISODES, TaskConfig
 
-from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.task import PAPER_TEST_EPISODES, TaskConfig
-from lever_flow import explain
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.config import AgentConfig
-from lever_flow.episodes import run_episode
+from lever_flow.episodes.record import run_episode
+from lever_flow.explain import attributions as explain
 from lever_flow.workflow.schema import ExplainParams
 
 TARGET_DEEP_S = 10.0

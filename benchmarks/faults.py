@@ -27,6 +27,8 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
+from lever_flow.workflow import artefacts
+
 ROOT = Path(__file__).resolve().parent.parent
 LEVER_FLOW = str(Path(sys.executable).parent / "lever-flow")
 # a pretrain of a few seconds, a deploy of one short episode on the emulator
@@ -214,7 +216,7 @@ def planted_checkpoint(root: Path) -> Row:
     scratch = Scratch(root, "planted", QUICK + DEPLOY)
     first = scratch.run("run", str(scratch.workflow))
     if first.returncode != 0:
-        return row("planted checkpoint", scratch, first.returncode, last_line(first.stderr))
+        return row("planted policy", scratch, first.returncode, last_line(first.stderr))
     (pretrain,) = [r for r in scratch.runs() if r.data.tags.get("lever_flow.stage") == "pretrain"]
     marker = scratch.dir / "code-ran"
 
@@ -222,12 +224,16 @@ def planted_checkpoint(root: Path) -> Row:
         def __reduce__(self):
             return (os.system, (f"touch {marker}",))
 
-    (stored,) = scratch.dir.glob(f"mlruns/*/{pretrain.info.run_id}/artifacts/checkpoint/agent.pt")
+    # what the deploy loads: the policy file of the train run's logged policy model
+    (model,) = scratch.client().search_logged_models(
+        [pretrain.info.experiment_id], filter_string=f"source_run_id = '{pretrain.info.run_id}'"
+    )
+    stored = Path(model.artifact_location.removeprefix("file://")) / artefacts.POLICY_IN_MODEL
     stored.write_bytes(pickle.dumps({"config": Payload()}))
     again = scratch.run("stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"])
     ran = "its code RAN" if marker.exists() else "its code did not run"
     return row(
-        "planted checkpoint (pickle with code)",
+        "planted policy (pickle with code)",
         scratch,
         again.returncode,
         f"{ran}: {last_line(again.stderr)}",

@@ -36,16 +36,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+from lever_flow.envs.task import PAPER_TEST_EPISODES, TaskConfig
 from train_pybullet import Floor, PhysicsClock, chained, held_out_summary
 from transfer import code_fingerprint, positive
 
-from envs.pybullet_sim import LeverPyBulletEnv
-from envs.task import PAPER_TEST_EPISODES, TaskConfig
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig, DemonstrationConfig
 from lever_flow.agent.loop import demonstration_seeds, train
-from lever_flow.demonstrations import record
-from lever_flow.episodes import run_episode
+from lever_flow.episodes.demonstrations import record
+from lever_flow.episodes.record import run_episode
 
 THRESHOLDS = (0.9, 0.95)
 
@@ -118,6 +118,16 @@ VARIANTS = {
             "gripper_action_l2": 0.0,
             "demonstrations": {"episodes": 1000, "batch_share": 0.5},
         },
+    ),
+    "demos1000_share50_nstep10": Variant(
+        "demos1000_share50 with 10-step returns (a home start's reward lies 40-60 steps on; one-step targets "
+        "moving 5 % a cycle carry it back ~8 steps in 300 episodes)",
+        {"epochs": 10, "n_step": 10, "demonstrations": {"episodes": 1000, "batch_share": 0.5}},
+    ),
+    "demos1000_share50_unfiltered": Variant(
+        "demos1000_share50 cloning every demonstration row (no Q-filter: on home states the critic rated "
+        "the actor's own actions above the oracle's on ~75 % of the rows, vetoing the cloning there)",
+        {"epochs": 10, "demonstrations": {"episodes": 1000, "batch_share": 0.5, "q_filter": False}},
     ),
     "demos_updates80_bc10": Variant(
         "demos, cloning weighted 10, 80 updates a cycle",

@@ -68,7 +68,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         (root / "workflow.yaml").write_text(WORKFLOW.format(epochs=args.epochs))
-        import lever_flow.workflow.train_stage  # noqa: F401  (a long-lived process has its imports done)
+        import lever_flow.workflow.stages.train  # noqa: F401  (a long-lived process has its imports done)
 
         serial_wall, serial_runs, serial_cpu = sweep_in(root / "serial", args.runs, "local")
         start = time.perf_counter()

@@ -29,16 +29,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+from lever_flow.envs.task import TaskConfig
 from transfer import positive, pretrained_file
 
-from envs.pybullet_sim import LeverPyBulletEnv
-from envs.task import TaskConfig
 from lever_flow.agent.agent import adam
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import COLLECTOR_BACKENDS, AgentConfig, CollectorConfig
 from lever_flow.agent.loop import held_out_seeds, train
 from lever_flow.agent.networks import Actor, Critic
-from lever_flow.episodes import run_episodes, summary
+from lever_flow.episodes.record import run_episodes, summary
 
 
 class BareUpdate:

@@ -25,12 +25,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from lever_flow.envs import env_class
 
-from envs import env_class
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.checkpoint import fine_tune_agent, load_agent, save_checkpoint
 from lever_flow.agent.loop import held_out_seeds, train
-from lever_flow.episodes import run_episodes, summary
+from lever_flow.episodes.record import run_episodes, summary
 from lever_flow.workflow.loader import load_workflow
 from lever_flow.workflow.schema import TrainParams
 

@@ -9,8 +9,7 @@ import importlib
 from dataclasses import dataclass
 
 import gymnasium
-
-from envs.task import TaskConfig
+from lever_flow.envs.task import TaskConfig
 
 
 @dataclass(frozen=True)
@@ -25,9 +24,11 @@ class Backend:
 
 BACKENDS: dict[str, Backend] = {
     "pybullet": Backend(
-        "lever_flow/LeverPyBullet-v0", "envs.pybullet_sim:LeverPyBulletEnv", randomizes=False
+        "lever_flow/LeverPyBullet-v0", "lever_flow.envs.pybullet_sim:LeverPyBulletEnv", randomizes=False
     ),
-    "mujoco": Backend("lever_flow/LeverMuJoCo-v0", "envs.mujoco_sim:LeverMuJoCoEnv", randomizes=True),
+    "mujoco": Backend(
+        "lever_flow/LeverMuJoCo-v0", "lever_flow.envs.mujoco_sim:LeverMuJoCoEnv", randomizes=True
+    ),
 }
 
 for _backend in BACKENDS.values():

@@ -5,14 +5,13 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-
-from envs import task
-from envs.randomization import Dynamics, sample_dynamics
-from envs.sim import LeverSim, SimState
+from lever_flow.envs import task
+from lever_flow.envs.randomization import Dynamics, sample_dynamics
+from lever_flow.envs.sim import LeverSim, SimState
 
 
 class LeverEnv(gym.Env):
-    """Move the lever to the goal angle (docs/task.md). Dict observation, 4 actions in [-1, 1].
+    """Move the lever to the goal angle (docs/spec.md). Dict observation, 4 actions in [-1, 1].
 
     Reset options (all optional): ``start`` ("home" | "grasp"), ``lever_angle``, ``goal`` (rad) and
     ``lever_position`` ((x, y) m) fix the episode's initial conditions instead of sampling them.

@@ -1,9 +1,10 @@
 """The one source of truth for the physical models: OpenMANIPULATOR-X arm and the lever.
 
-Arm kinematics, inertias, limits and actuator figures are ROBOTIS's published values
-(shared/reference/robot.md); geometry is our own simple boxes, and everything about the lever is ours
-(docs/task.md). The URDF files under ``envs/assets`` are generated from this module (``python -m envs.urdf``),
-and the analytic kinematics read their joint origins from here, so nothing is written down twice.
+Arm kinematics, inertias, limits and actuator figures are ROBOTIS's published values (its e-Manual for
+the OpenMANIPULATOR-X and the XM430-W350); geometry is our own simple boxes, and everything about the lever
+is ours (docs/spec.md). The URDF files under ``envs/assets`` are generated from this module
+(``python -m lever_flow.envs.urdf``), and the analytic kinematics read their joint origins from here, so
+nothing is written down twice.
 """
 
 from __future__ import annotations

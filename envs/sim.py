@@ -6,8 +6,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-
-from envs.randomization import Dynamics
+from lever_flow.envs.randomization import Dynamics
 
 
 @dataclass(frozen=True)

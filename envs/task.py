@@ -10,10 +10,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import StrictInt  # workflow files: YAML's true/false are not the integers 1/0
-
-from envs import kinematics
-from envs.params import (
+from lever_flow.envs import kinematics
+from lever_flow.envs.params import (
     ARM,
     ARM_JOINT_NAMES,
     FINGER_THICKNESS,
@@ -25,12 +23,13 @@ from envs.params import (
     LEVER_LENGTH,
     LEVER_PIVOT_HEIGHT,
 )
-from envs.randomization import DynamicsRandomization
+from lever_flow.envs.randomization import DynamicsRandomization
+from pydantic import StrictInt  # workflow files: YAML's true/false are not the integers 1/0
 
 OBSERVATION_SIZE = 19
 STATE_SIZE = OBSERVATION_SIZE + 1
 ACTION_SIZE = 4
-# Feature names of the 20-dim state in docs/task.md order (used by explanation and logging).
+# Feature names of the 20-dim state in docs/spec.md order (used by explanation and logging).
 STATE_NAMES = (
     *(f"{j}_pos" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
     *(f"{j}_vel" for j in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)),
@@ -64,7 +63,7 @@ RESET_OPTIONS = ("start", "lever_angle", "goal", "lever_position")
 
 @dataclass(frozen=True)
 class TaskConfig:
-    """Everything that defines the task; defaults are the paper's numbers and ours from docs/task.md."""
+    """Everything that defines the task; defaults are the paper's numbers and ours from docs/spec.md."""
 
     # workflow files: unknown keys, NaN and infinities are errors
     __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False}
@@ -123,7 +122,7 @@ class Episode:
     @property
     def heading(self) -> float:
         """Joint 1 faces the lever: theta1 = atan2(y_lever, x_lever), about joint 1's axis, so the arm moves
-        in the lever's plane (docs/task.md)."""
+        in the lever's plane (docs/spec.md)."""
         return kinematics.heading_to(self.lever_position)
 
 
@@ -226,7 +225,7 @@ def sample_episode(rng: np.random.Generator, config: TaskConfig, options: dict |
     if unknown:
         raise ValueError(f"unknown reset option {unknown[0]!r}; expected one of {', '.join(RESET_OPTIONS)}")
     start = options.get("start")
-    if start is None:  # training starts half of its episodes grasping the lever (docs/task.md)
+    if start is None:  # training starts half of its episodes grasping the lever (docs/spec.md)
         start = "home"
         grasp, reach = config.grasp_start_probability, config.reach_start_probability
         if grasp > 0 or reach > 0:  # no draw at all when every episode starts home
@@ -270,7 +269,7 @@ def observation(
     end_effector: np.ndarray,
     lever_angle: float,
 ) -> np.ndarray:
-    """The 19-dim observation in docs/task.md order (the goal is appended separately)."""
+    """The 19-dim observation in docs/spec.md order (the goal is appended separately)."""
     return np.concatenate(
         [
             joint_positions,

@@ -19,20 +19,14 @@ import numpy as np
 from mlflow.entities import RunStatus
 
 from lever_flow import owners, stopping, tracking
-from lever_flow.tracking import ERROR_TAG
+from lever_flow.tracking import ERROR_TAG, SEED_TAG, SWEEP_RUN_TAG, SWEEP_TAG, VARIANT_KEY_TAG, VARIANT_TAG
 from lever_flow.workflow import artefacts
-from lever_flow.workflow.engine import content_hash, error_line, run_workflow, stage_results
-from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.engine import content_hash, run_workflow, stage_results
+from lever_flow.workflow.errors import WorkflowError, error_line
+from lever_flow.workflow.kinds import KINDS
 from lever_flow.workflow.loader import LoadedWorkflow, load_workflow
 
 EXECUTORS = ("local", "ray")
-SWEEP_TAG = tracking.tag("sweep")  # on the sweep run: what it sweeps
-SWEEP_RUN_TAG = tracking.tag("sweep_run")  # on each workflow run of a sweep: the sweep run's id
-VARIANT_TAG = tracking.tag("variant")  # ...its grid point, e.g. "finetune.agent.lr_actor=0.0008"
-SEED_TAG = tracking.tag("seed")
-VARIANT_KEY_TAG = tracking.tag(
-    "variant_key"
-)  # hash of its resolved workflow and the code: what a rerun reuses
 FINISHED, FAILED, KILLED = (
     RunStatus.to_string(s) for s in (RunStatus.FINISHED, RunStatus.FAILED, RunStatus.KILLED)
 )
@@ -141,19 +135,15 @@ def expand(grid: list[tuple[str, list[str]]], seeds: int) -> list[Variant]:
 
 
 def sweep_overrides(base: LoadedWorkflow, seed: int, threads: int | None) -> dict[str, str]:
-    """What the sweep itself sets in each run: the seed of every train stage's agent, of every demonstrate
-    stage's episodes and of every explain stage's second estimator, and with ``threads`` the torch threads
-    of every train stage."""
+    """What the sweep itself sets in each run: each stage's ``seed_keys`` (``kinds.KINDS``: the seed of a
+    train stage's agent, of a demonstrate stage's episodes, of an explain stage's second estimator) and,
+    with ``threads``, its ``threads_key``."""
     out = {}
     for name, stage in base.workflow.stages.items():
-        if stage.kind == "train":
-            out[f"{name}.agent.seed"] = str(seed)
-            if threads is not None:
-                out[f"{name}.agent.torch_threads"] = str(threads)
-        elif stage.kind == "demonstrate":  # each seed learns from demonstrations of its own
-            out[f"{name}.seed"] = str(seed)
-        elif stage.kind == "explain":
-            out[f"{name}.second_estimator.seed"] = str(seed)
+        kind = KINDS[stage.kind]
+        out.update({f"{name}.{key}": str(seed) for key in kind.seed_keys})
+        if threads is not None and kind.threads_key:
+            out[f"{name}.{kind.threads_key}"] = str(threads)
     return out
 
 
@@ -372,7 +362,8 @@ def _sweep(
     uri = absolute_uri(tracking.configure(tracking_uri))
     tracking.configure(uri)
     name = loaded[0].workflow.name
-    experiment_id = tracking.experiment_id(name)  # created here, before any worker opens the store
+    # created here, before any worker opens the store
+    experiment_id = tracking.experiment_id(name, loaded[0].workflow.description)
     code = tracking.code_version()
     client = mlflow.MlflowClient()
     description = f"{seeds} seeds" + "".join(f"; {key}={','.join(values)}" for key, values in grid)

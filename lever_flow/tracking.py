@@ -55,10 +55,19 @@ def tag(name: str) -> str:
 
 
 ERROR_TAG = tag("error")  # why a run failed or was killed, in one line
+# a sweep's runs (``lever-flow sweep``)
+SWEEP_TAG = tag("sweep")  # on the sweep run: what it sweeps
+SWEEP_RUN_TAG = tag("sweep_run")  # on each workflow run of a sweep: the sweep run's id
+VARIANT_TAG = tag("variant")  # ...its grid point, e.g. "finetune.agent.lr_actor=0.0008"
+SEED_TAG = tag("seed")
+VARIANT_KEY_TAG = tag("variant_key")  # hash of its resolved workflow and the code: what a rerun reuses
 
 
 class TrackingError(Exception):
     """The tracking store cannot be used: nothing answers at its URI."""
+
+
+SYSTEM_METRICS_INTERVAL_S = 5  # s between samples of a stage run's system/* metrics (MLflow's default: 10)
 
 
 def configure(tracking_uri: str | None = None, *, existing: bool = False) -> str:
@@ -75,6 +84,9 @@ def configure(tracking_uri: str | None = None, *, existing: bool = False) -> str
         check_server(uri)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # keep errors to one line
     mlflow.set_tracking_uri(uri)
+    mlflow.set_system_metrics_sampling_interval(SYSTEM_METRICS_INTERVAL_S)
+    # "Started monitoring system metrics." and two lines more per stage run: a command's output is its own
+    logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)
     if uri.startswith("sqlite:///"):
         _open_sqlite_store(uri)
     return uri
@@ -141,18 +153,33 @@ def check_server(uri: str, timeout: float = SERVER_TIMEOUT_S) -> None:
         raise TrackingError(f"no MLflow server answers at {uri} ({reason})") from None
 
 
-def experiment_id(name: str) -> str:
+# MLflow 3's UI opens an experiment on the page its kind says; without the tag it shows the GenAI
+# onboarding ("Send your first trace") instead of the runs
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+EXPERIMENT_DESCRIPTION_TAG = "mlflow.note.content"  # what the UI shows as the experiment's description
+
+
+def experiment_id(name: str, description: str = "") -> str:
     """The experiment of a workflow, created on first use (MLflow's default artefact root: ./mlruns); two
-    processes creating it at once both get it."""
-    existing = mlflow.get_experiment_by_name(name)
-    if existing is not None:
-        return existing.experiment_id
-    try:
-        return mlflow.create_experiment(name)
-    except mlflow.exceptions.MlflowException as error:
-        if error.error_code != "RESOURCE_ALREADY_EXISTS":
-            raise
-        return mlflow.get_experiment_by_name(name).experiment_id  # another process created it meanwhile
+    processes creating it at once both get it. Tagged as model training, with the workflow's
+    ``description`` as its own, so that the UI opens it on its runs."""
+    experiment = mlflow.get_experiment_by_name(name)
+    if experiment is None:
+        try:
+            mlflow.create_experiment(name)
+        except mlflow.exceptions.MlflowException as error:
+            if error.error_code != "RESOURCE_ALREADY_EXISTS":  # else another process created it meanwhile
+                raise
+        experiment = mlflow.get_experiment_by_name(name)
+    wanted = {EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}
+    if description:
+        wanted[EXPERIMENT_DESCRIPTION_TAG] = description
+    client = mlflow.MlflowClient()
+    for key, value in wanted.items():
+        if experiment.tags.get(key) != value:  # a new experiment, one made before, or by another tool
+            client.set_experiment_tag(experiment.experiment_id, key, value)
+    return experiment.experiment_id
 
 
 def flatten(values: Any, prefix: str = "") -> dict[str, str]:

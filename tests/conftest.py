@@ -1,7 +1,6 @@
 import pytest
-
-from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.pybullet_sim import LeverPyBulletEnv
+from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
+from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
 
 BACKENDS = {"pybullet": LeverPyBulletEnv, "mujoco": LeverMuJoCoEnv}
 

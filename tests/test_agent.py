@@ -73,7 +73,7 @@ def test_networks_start_as_the_her_reference_codes_glorot_uniform_weights_and_ze
 
 
 def _lever_like_env():
-    from envs.pybullet_sim import LeverPyBulletEnv
+    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
 
     return LeverPyBulletEnv()
 
@@ -395,13 +395,17 @@ def test_a_checkpoint_saved_when_the_agent_owned_the_grasp_start_share_still_loa
     assert loaded.config == TINY and not hasattr(loaded.config, "grasp_start_probability")
 
 
-def test_loading_a_policy_for_inference_acts_as_saved_and_leaves_every_random_generator_as_it_was(tmp_path):
+@pytest.mark.parametrize("saved_as", ["checkpoint", "policy file"])
+def test_loading_a_policy_for_inference_acts_as_saved_and_leaves_every_random_generator_as_it_was(
+    tmp_path, saved_as
+):
     import random
 
-    from lever_flow.agent.checkpoint import load_policy
+    from lever_flow.agent.checkpoint import load_policy, save_policy
 
     agent = make_agent(PointGoalEnv(), TINY)
-    save_checkpoint(agent, tmp_path / "agent.pt")
+    agent.observation_normalizer.update(torch.randn(50, agent.observation_size) * 3 + 1)  # not the identity
+    (save_checkpoint if saved_as == "checkpoint" else save_policy)(agent, tmp_path / "agent.pt")
     torch.manual_seed(5), np.random.seed(5), random.seed(5)
     before = torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate()
     policy = load_policy(tmp_path / "agent.pt")
@@ -409,3 +413,18 @@ def test_loading_a_policy_for_inference_acts_as_saved_and_leaves_every_random_ge
     assert torch.equal(before[0], after[0]) and np.array_equal(before[1], after[1]) and before[2] == after[2]
     states = torch.randn(8, agent.observation_size + agent.goal_size)
     assert torch.equal(policy(states), agent.state_policy()(states))
+
+
+def test_a_policy_file_holds_the_policy_alone_and_one_whose_tensors_do_not_fit_it_is_refused(tmp_path):
+    from lever_flow.agent.checkpoint import CheckpointError, load_policy, save_policy
+
+    agent = make_agent(PointGoalEnv(), TINY)
+    save_policy(agent, tmp_path / "policy.pt")
+    save_checkpoint(agent, tmp_path / "agent.pt")
+    state = torch.load(tmp_path / "policy.pt", weights_only=True)
+    assert not any(k.startswith(("critic", "target")) for k in state["policy"])  # the actor and normalisers
+    assert (tmp_path / "policy.pt").stat().st_size < (tmp_path / "agent.pt").stat().st_size / 2
+    state["config"]["hidden_sizes"] = [7]
+    torch.save(state, tmp_path / "mismatched.pt")
+    with pytest.raises(CheckpointError, match=r"mismatched\.pt: its policy does not fit its settings"):
+        load_policy(tmp_path / "mismatched.pt")

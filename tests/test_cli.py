@@ -80,7 +80,8 @@ def test_train_resume_from_what_is_not_a_checkpoint_is_one_clear_line(tmp_path, 
 
 
 def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings(tmp_path):
-    from envs.pybullet_sim import LeverPyBulletEnv
+    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+
     from lever_flow.agent.agent import make_agent
     from lever_flow.agent.checkpoint import load_agent, save_checkpoint
     from lever_flow.agent.config import AgentConfig
@@ -100,7 +101,7 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
     result = run("train", "--resume", "--checkpoint", str(path), "--seed", "1", "--epochs", "2")
     said = unboxed(result.stderr)
     assert result.returncode == 2, result.stderr
-    assert f"{path} was trained with seed=3; --resume trains it on unchanged" in said
+    assert f"{path}: seed=1: the agent was trained with seed=3; training on may change only epochs" in said
     assert "Traceback" not in result.stderr
 
 
@@ -522,19 +523,22 @@ def test_runs_started_at_once_in_a_new_folder_all_finish(tmp_path):
     assert [process.returncode for process in started] == [0] * 4, "\n".join(e[-1500:] for e in errors)
 
 
-def test_a_damaged_upstream_checkpoint_is_one_line_naming_the_run(tmp_path):
+def test_a_damaged_upstream_policy_is_one_line_naming_the_run(tmp_path):
     from mlflow.tracking import MlflowClient
+
+    from lever_flow.workflow import artefacts
 
     first = run_in(tmp_path, "run", tiny(tmp_path))  # pretrain, then deploy on the emulator
     assert first.returncode == 0, first.stderr[-2000:]
     c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     (pretrain,) = c.search_runs(["1"], "tags.`lever_flow.stage` = 'pretrain'")
-    (stored,) = tmp_path.glob(f"mlruns/1/{pretrain.info.run_id}/artifacts/checkpoint/agent.pt")
+    (model,) = c.search_logged_models(["1"], filter_string=f"source_run_id = '{pretrain.info.run_id}'")
+    stored = Path(model.artifact_location.removeprefix("file://")) / artefacts.POLICY_IN_MODEL
     stored.write_bytes(b"not a checkpoint")  # a damaged disk, or a file planted in a shared store
     again = run_in(tmp_path, "stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"])
     said = [line for line in again.stderr.splitlines() if line.startswith(("error", "Traceback"))]
     assert again.returncode == 2 and len(said) == 1, again.stderr[-2000:]
-    assert f"the checkpoint of train run {pretrain.info.run_id}: " in said[0], said
+    assert f"the policy of train run {pretrain.info.run_id}: " in said[0], said
     assert "not a lever-flow checkpoint" in said[0]
 
 
@@ -551,3 +555,28 @@ def test_a_killed_commands_scratch_folder_is_removed_by_the_next_command(tmp_pat
     with stopping.scratch_directory() as scratch:
         assert Path(scratch).parent == tmp_path
     assert not dead.exists() and alive.exists() and not Path(scratch).exists()
+
+
+def test_deploy_runs_a_registered_policy_on_the_emulator_outside_any_workflow(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    first = run_in(tmp_path, "run", tiny(tmp_path))  # pretrain, then deploy on the emulator
+    assert first.returncode == 0, first.stderr[-2000:]
+    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    runs_before = {r.info.run_id for e in c.search_experiments() for r in c.search_runs([e.experiment_id])}
+    deployed_alias = "models:/lever-flow-policy@deployed"  # set by the workflow's deploy
+    bad = run_in(tmp_path, "deploy", deployed_alias, "-S", "deploy.hardware.max_step=-1")
+    assert "lever-flow deploy -S deploy.hardware.max_step=-1: " in one_error_line(bad)
+    unknown = one_error_line(run_in(tmp_path, "deploy", "models:/lever-flow-policy@nope"))
+    assert unknown.startswith("error: models:/lever-flow-policy@nope: ")
+    runs_after = {r.info.run_id for e in c.search_experiments() for r in c.search_runs([e.experiment_id])}
+    assert runs_after == runs_before  # refused before any run started
+
+    deployed = run_in(tmp_path, "deploy", deployed_alias)
+    assert deployed.returncode == 0, deployed.stderr[-2000:]
+    run = c.get_run(deployed.stdout.strip().splitlines()[-1].split()[-1])
+    assert run.info.status == "FINISHED" and c.get_experiment(run.info.experiment_id).name == "deploys"
+    assert run.data.tags["lever_flow.policy_version"] == "lever-flow-policy/1"  # the pretrain stage's
+    assert "deploy/success_rate" in run.data.metrics
+    assert "episodes/episodes.json" in [a.path for a in c.list_artifacts(run.info.run_id, "episodes")]
+    assert c.get_model_version("lever-flow-policy", "1").tags["deploy_run"] == run.info.run_id

@@ -243,9 +243,10 @@ def test_a_checkpoint_trained_with_demonstrations_resumes_exactly(tmp_path):
 
 
 def test_demonstrations_are_recorded_as_the_collectors_episodes_and_load_without_pickle(tmp_path):
-    from envs import env_class
-    from envs.task import TaskConfig
-    from lever_flow.demonstrations import Demonstrations, record
+    from lever_flow.envs import env_class
+    from lever_flow.envs.task import TaskConfig
+
+    from lever_flow.episodes.demonstrations import Demonstrations, record
 
     task = TaskConfig(horizon=10, grasp_start_probability=0.5)
     make_env = functools.partial(env_class("pybullet"), task)
@@ -322,7 +323,7 @@ def stage_runs(cwd, run_id) -> dict:
 def test_a_demonstrate_stage_is_tracked_with_its_dataset_and_cached_on_a_rerun(engine):
     import mlflow
 
-    from lever_flow.demonstrations import Demonstrations
+    from lever_flow.episodes.demonstrations import Demonstrations
     from lever_flow.workflow.loader import load_workflow
 
     engine, cwd = engine
@@ -348,8 +349,10 @@ def test_a_demonstrate_stage_is_tracked_with_its_dataset_and_cached_on_a_rerun(e
     ]
     # the train stage that needs it: the lineage tag, the same dataset as its input, the cloning's metrics
     assert pretrain.data.tags["lever_flow.upstream.demonstrate"] == demonstrate.info.run_id
-    (used,) = mlflow.get_run(pretrain.info.run_id).inputs.dataset_inputs
+    inputs = {i.dataset.name: i for i in mlflow.get_run(pretrain.info.run_id).inputs.dataset_inputs}
+    used = inputs["demonstrations"]  # beside the episodes that scored it (held-out, the paper's five)
     assert used.dataset.digest == shown.dataset.digest
+    assert {t.key: t.value for t in used.tags} == {"mlflow.data.context": "training"}
     for name in ("train/bc_loss", "train/bc_filter_rate"):
         assert [m.step for m in client(cwd).get_metric_history(pretrain.info.run_id, name)] == [1]
     assert 0 <= pretrain.data.metrics["train/bc_filter_rate"] <= 1
@@ -360,7 +363,7 @@ def test_a_demonstrate_stage_is_tracked_with_its_dataset_and_cached_on_a_rerun(e
     assert said[1] == f"pretrain: cached (run {pretrain.info.run_id})"
     from typer.testing import CliRunner
 
-    from cli import app
+    from lever_flow.cli import app
 
     listing = CliRunner().invoke(app, ["runs", "--tracking-uri", uri])
     assert listing.exit_code == 0 and "demonstrate  CACHED    demonstrate/success_rate" in listing.stdout
@@ -401,7 +404,7 @@ def test_a_resumed_workflow_trains_again_on_the_demonstrations_it_recorded(engin
 def test_the_demos_workflow_plans_demonstrate_pretrain_finetune_deploy_explain():
     from typer.testing import CliRunner
 
-    from cli import app
+    from lever_flow.cli import app
     from lever_flow.workflow.loader import load_workflow
 
     result = CliRunner().invoke(app, ["run", str(ROOT / "workflows" / "demos.yaml"), "--dry-run"])

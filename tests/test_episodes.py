@@ -4,11 +4,11 @@ import mlflow
 import numpy as np
 import pytest
 import torch
+from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
+from lever_flow.envs.task import PAPER_TEST_EPISODES, STATE_SIZE, TaskConfig
 
-from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.task import PAPER_TEST_EPISODES, STATE_SIZE, TaskConfig
-from lever_flow.episodes import EpisodeRecord, run_episode, summary, wilson_interval
-from lever_flow.review import EPISODES_INDEX, load_episodes, log_episodes
+from lever_flow.episodes.record import EpisodeRecord, run_episode, summary, wilson_interval
+from lever_flow.episodes.review import EPISODES_INDEX, load_episodes, log_episodes
 from lever_flow.workflow.artefacts import TEST_EPISODES_DIR
 
 
@@ -62,8 +62,8 @@ def test_the_summary_scores_each_start_kind_apart():
     env.close()
     starts = [r.options["start"] for r in records]
     assert set(starts) == {"home", "grasp"}  # the seeds chose both kinds
-    for r in records:  # final lever angles: the first episode ends on its goal, the others 1 rad off
-        r.states[-1, 18] = r.states[-1, 19] + (0.0 if r is records[0] else 1.0)
+    for r in records:  # final errors: the first episode ends on its goal, the others 1 rad off
+        r.lever_errors[-1] = 0.0 if r is records[0] else 1.0
     got = summary(records)
     assert got["success_rate"] == pytest.approx(1 / 6)
     assert got[f"success_rate_{starts[0]}"] == pytest.approx(1 / starts.count(starts[0]))
@@ -115,3 +115,17 @@ def test_the_summary_tells_near_misses_and_goals_reached_then_lost_from_the_rest
 def test_the_success_interval_is_wilsons(successes, trials, low, high):
     """Published 95 % Wilson intervals; at 0 and 1 the interval is not empty, as a normal one would be."""
     assert wilson_interval(successes, trials) == pytest.approx((low, high), abs=1e-4)
+
+
+def test_an_episode_succeeds_by_the_envs_rule_even_where_the_lever_angle_it_observed_is_noisy():
+    from lever_flow.envs.randomization import DynamicsRandomization
+
+    noisy = DynamicsRandomization(enabled=True, observation_noise=(0.05, 0.05))  # 2 thresholds of noise
+    env = LeverMuJoCoEnv(TaskConfig(min_start_goal_gap=0.0, randomization=noisy))
+    options = {"start": "home", "lever_angle": 0.3, "goal": 0.31, "lever_position": (0.22, 0.0)}
+    record = run_episode(env, ConstantPolicy([0.0, 0.0, 0.0, 1.0]), seed=3, options=options)
+    env.close()
+    observed = np.abs(record.states[:, 18] - record.states[:, 19])
+    assert np.any(observed >= record.threshold)  # the states alone would call some steps failures
+    assert np.all(record.errors < record.threshold) and record.success  # the arm never touched the lever
+    assert record.rewards.max() == record.rewards.min() == 0.0  # the env rewarded every step

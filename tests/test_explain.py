@@ -11,18 +11,19 @@ import numpy as np
 import pydantic
 import pytest
 import torch
+from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
+from lever_flow.envs.task import ACTION_NAMES, PAPER_TEST_EPISODES, STATE_NAMES, STATE_SIZE, TaskConfig
 from mlflow.entities import RunStatus
 from mlflow.tracking import MlflowClient
 
-from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.task import ACTION_NAMES, PAPER_TEST_EPISODES, STATE_NAMES, STATE_SIZE, TaskConfig
-from lever_flow import explain, tracking
+from lever_flow import tracking
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig
-from lever_flow.episodes import run_episode
-from lever_flow.explain_rerun import entity_path
-from lever_flow.review import RERUN_APP_ID, log_episodes, recording_id
+from lever_flow.episodes.record import run_episode
+from lever_flow.episodes.review import RERUN_APP_ID, log_episodes, recording_id
+from lever_flow.explain import attributions as explain
+from lever_flow.explain.recording import entity_path
 from lever_flow.workflow import artefacts, engine, kinds
 from lever_flow.workflow.artefacts import DEPLOY_EPISODES_DIR
 from lever_flow.workflow.errors import WorkflowError
@@ -43,7 +44,7 @@ def test_shaps_kernels_run_as_plain_python_and_numba_is_left_as_it_was():
 import sys
 import numba
 from numba.core.registry import CPUDispatcher
-from lever_flow import explain_plots
+from lever_flow.explain import plots as explain_plots
 jitted = [f"{n}.{k}" for n, m in list(sys.modules.items()) if n.startswith("shap") and m
           for k, v in vars(m).items() if isinstance(v, CPUDispatcher)]
 users = numba.njit(lambda x: x + 1)
@@ -290,7 +291,7 @@ def test_an_episode_index_the_deploy_run_lacks_fails_the_run_before_anything_is_
 
 
 def test_a_deploy_run_without_episodes_is_refused(store):
-    from lever_flow.workflow.explain_stage import run_explain_stage
+    from lever_flow.workflow.stages.explain import run_explain_stage
 
     client = MlflowClient(store["uri"])
     with mlflow.start_run(
@@ -309,7 +310,7 @@ def test_a_deploy_run_without_episodes_is_refused(store):
 def test_the_stage_command_says_a_bad_index_in_one_line_and_exits_2(store):
     from typer.testing import CliRunner
 
-    from cli import app
+    from lever_flow.cli import app
 
     args = ["stage", "explain", "--run-id", store["parent"], "--tracking-uri", store["uri"]]
     result = CliRunner().invoke(app, [*args, "-S", "explain.explained_episode=5"])

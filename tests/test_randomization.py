@@ -4,12 +4,11 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.params import HOME, START_POSE_TOLERANCE
-from envs.pybullet_sim import LeverPyBulletEnv
-from envs.randomization import Dynamics, DynamicsRandomization
-from envs.task import TaskConfig
+from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
+from lever_flow.envs.params import HOME, START_POSE_TOLERANCE
+from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+from lever_flow.envs.randomization import Dynamics, DynamicsRandomization
+from lever_flow.envs.task import TaskConfig
 
 ON = DynamicsRandomization(enabled=True)
 

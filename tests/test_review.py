@@ -12,15 +12,15 @@ import mlflow
 import numpy as np
 import pytest
 import torch
+from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
+from lever_flow.envs.oracle import OracleController
+from lever_flow.envs.params import ARM, END_EFFECTOR_LINK, LEVER
+from lever_flow.envs.task import PAPER_TEST_EPISODES, handle_position
 
-from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.oracle import OracleController
-from envs.params import ARM, END_EFFECTOR_LINK, LEVER
-from envs.task import PAPER_TEST_EPISODES, handle_position
-from lever_flow.episode_plots import gripper_changes
-from lever_flow.episodes import run_episode
-from lever_flow.review import log_episodes, recording_id
-from lever_flow.scene import arm_poses, lever_poses, shapes
+from lever_flow.episodes.plots import gripper_changes
+from lever_flow.episodes.record import run_episode
+from lever_flow.episodes.review import log_episodes, recording_id
+from lever_flow.episodes.scene import arm_poses, lever_poses, shapes
 from lever_flow.workflow.artefacts import TEST_EPISODES_DIR
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -132,7 +132,7 @@ def test_log_episodes_refuses_without_an_active_run_or_episodes(records):
 
 
 def test_a_deploy_stage_hands_on_the_index_its_review_writes():
-    from lever_flow.review import EPISODES_INDEX
+    from lever_flow.episodes.review import EPISODES_INDEX
     from lever_flow.workflow import artefacts
 
     assert artefacts.DEPLOY_EPISODES == f"{artefacts.DEPLOY_EPISODES_DIR}/{EPISODES_INDEX}"
@@ -141,19 +141,20 @@ def test_a_deploy_stage_hands_on_the_index_its_review_writes():
 def test_finding_an_explain_runs_recordings_loads_neither_shap_nor_the_stage_runners(tmp_path):
     check = f"""
 import sys, mlflow
-from lever_flow import tracking, viewer
+from lever_flow import tracking
+from lever_flow.workflow import queries
 mlflow.set_tracking_uri("sqlite:///{tmp_path / "mlflow.db"}")
 with mlflow.start_run(tags={{tracking.tag("kind"): "explain"}}) as run:
     pass
 try:
-    viewer.find_recordings(run.info.run_id)
-except viewer.RecordingNotFound:  # it has none: what matters is what looking for them loaded
+    queries.find_recordings(run.info.run_id)
+except queries.RecordingNotFound:  # it has none: what matters is what looking for them loaded
     pass
 """
     script = tmp_path / "look.py"
     script.write_text(
         check + "print(sorted(m for m in sys.modules if m.split('.')[0] in ('shap', 'numba') "
-        "or m.startswith('lever_flow.workflow.') and m.endswith('_stage')))\n"
+        "or m.startswith('lever_flow.workflow.stages.')))\n"
     )
     looked = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path)
     assert looked.stdout.strip().splitlines()[-1] == "[]", looked.stderr[-1500:]

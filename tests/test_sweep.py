@@ -125,7 +125,7 @@ def test_a_bad_grid_is_refused(sets, message):
 def test_bad_sweep_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, args, message):
     from typer.testing import CliRunner
 
-    from cli import app
+    from lever_flow.cli import app
 
     monkeypatch.chdir(tmp_path)  # in-process: refused before anything heavy is imported
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
@@ -256,7 +256,7 @@ CTRL_C = textwrap.dedent(
     import signal, sys
     # Ctrl-C as in a terminal, also when the suite runs in the background (where SIGINT starts ignored)
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    from cli import app
+    from lever_flow.cli import app
     app(sys.argv[1:], prog_name="lever-flow")
     """
 )

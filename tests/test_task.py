@@ -4,10 +4,9 @@ import math
 
 import numpy as np
 import pytest
-
-from envs import task
-from envs.kinematics import forward_kinematics
-from envs.params import ARM, GRIPPER_CLOSED, GRIPPER_OPEN
+from lever_flow.envs import task
+from lever_flow.envs.kinematics import forward_kinematics
+from lever_flow.envs.params import ARM, GRIPPER_CLOSED, GRIPPER_OPEN
 
 CONFIG = task.TaskConfig()
 
@@ -47,7 +46,7 @@ def test_every_sampled_lever_position_can_be_grasped_over_the_goal_range():
 
 
 def test_the_arm_turns_its_plane_through_the_lever():
-    """docs/task.md: the arm moves in the lever's plane. That plane holds joint 1's axis, 12 mm in front of
+    """docs/spec.md: the arm moves in the lever's plane. That plane holds joint 1's axis, 12 mm in front of
     the base frame's origin: atan2 about the origin left a lever at bearing 0.5 rad 6 mm aside."""
     joint1_x = ARM.joint("joint1").xyz[0]
     for position in [(0.2, 0.05), (0.16, 0.12), (0.25, -0.11)]:

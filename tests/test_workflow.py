@@ -1,5 +1,6 @@
 """Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
 
+import json
 import os
 import resource
 import signal
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import mlflow
 import pytest
+import torch
 import yaml
 from mlflow.tracking import MlflowClient
 
@@ -68,6 +70,68 @@ def test_the_smoke_workflow_makes_a_parent_run_with_a_child_per_stage(smoke):
     )
     assert "workflow.yaml" in [a.path for a in c.list_artifacts(run_id)]
     assert parent.data.tags["mlflow.source.git.commit"]
+
+
+def test_a_workflows_experiment_opens_on_its_runs_in_the_mlflow_ui_with_the_workflows_description(smoke):
+    import yaml
+
+    cwd, _, _ = smoke
+    tags = client(cwd).get_experiment_by_name("smoke").tags
+    assert tags["mlflow.experimentKind"] == "custom_model_development"  # MLflow 3: else the GenAI page
+    described = yaml.safe_load(SMOKE.read_text())["description"]
+    assert tags["mlflow.note.content"] == described
+
+
+def test_each_train_stage_registers_its_policy_and_the_deploy_says_which_version_it_ran(smoke):
+    cwd, run_id, _ = smoke
+    c = client(cwd)
+    stages = stages_of(cwd, run_id)
+    registered = {s: stages[s].data.tags["lever_flow.policy_version"] for s in ("pretrain", "finetune")}
+    versions = {s: c.get_model_version(*registered[s].rsplit("/", 1)) for s in registered}
+    assert {v.name for v in versions.values()} == {"lever-flow-policy"}  # one model, a version per stage
+    assert versions["pretrain"].version != versions["finetune"].version
+    for stage, simulator in (("pretrain", "pybullet"), ("finetune", "mujoco")):
+        tags = versions[stage].tags
+        assert (tags["workflow"], tags["stage"], tags["simulator"]) == ("smoke", stage, simulator)
+        held_out = stages[stage].data.metrics["eval/success_rate"]
+        assert float(tags["held_out_success"]) == pytest.approx(held_out, abs=1e-3)
+    deploy = stages["deploy"]
+    assert deploy.data.tags["lever_flow.policy_version"] == registered["finetune"]
+    deployed = c.get_model_version_by_alias("lever-flow-policy", "deployed")
+    assert deployed.version == versions["finetune"].version
+    assert deployed.tags["deploy_run"] == deploy.info.run_id
+    aliases = c.get_registered_model("lever-flow-policy").aliases
+    solved_all = deploy.data.metrics["deploy/success_rate"] == 1.0
+    assert ("champion" in aliases) == solved_all
+
+
+def test_a_stage_run_records_mlflows_system_metrics(smoke):
+    cwd, run_id, _ = smoke
+    deploy = stages_of(cwd, run_id)["deploy"]  # in real time on the emulator: several sampling intervals
+    for metric in ("system/cpu_utilization_percentage", "system/system_memory_usage_megabytes"):
+        assert metric in deploy.data.metrics
+
+
+def test_the_episodes_that_scored_a_run_are_mlflow_datasets_and_their_results_a_table(smoke):
+    cwd, run_id, _ = smoke
+    stages = stages_of(cwd, run_id)
+    for stage, names in (
+        ("pretrain", {"held-out episodes": 4, "the paper's test episodes": 5}),  # smoke.yaml's eval_episodes
+        ("deploy", {"deployed episodes": 2}),  # smoke.yaml's two
+    ):
+        inputs = {
+            i.dataset.name: i for i in client(cwd).get_run(stages[stage].info.run_id).inputs.dataset_inputs
+        }
+        for name, rows in names.items():
+            assert {t.key: t.value for t in inputs[name].tags}["mlflow.data.context"] == "evaluation"
+            assert json.loads(inputs[name].dataset.profile)["num_rows"] == rows
+            columns = {c["name"] for c in json.loads(inputs[name].dataset.schema)["mlflow_colspec"]}
+            assert {"seed", "start", "lever_angle", "goal"} <= columns
+    table = client(cwd).download_artifacts(stages["deploy"].info.run_id, "episodes/results.json", str(cwd))
+    results = json.loads(Path(table).read_text())  # MLflow's table: {"columns": [...], "data": [rows]}
+    assert len(results["data"]) == 2 and {"start_goal_gap", "final_error", "success"} <= set(
+        results["columns"]
+    )
 
 
 def test_parameters_metrics_and_artefacts_are_logged(smoke):
@@ -134,7 +198,7 @@ def headless_view(cwd: Path, *args: str, store: str = "mlflow.db"):
     in-process on the smoke store: a fresh interpreter per call would cost seconds of imports."""
     from typer.testing import CliRunner
 
-    from cli import app
+    from lever_flow.cli import app
 
     uri = f"sqlite:///{cwd / store}"
     no_display = {"DISPLAY": None, "WAYLAND_DISPLAY": None}
@@ -222,7 +286,7 @@ def test_the_logged_policy_loads_and_maps_the_state_to_actions(smoke, monkeypatc
 def test_the_deploy_stage_runs_the_finetuned_policy_on_the_emulator(smoke):
     import numpy as np
 
-    from lever_flow.episodes import EpisodeRecord
+    from lever_flow.episodes.record import EpisodeRecord
 
     cwd, run_id, _ = smoke
     stages = stages_of(cwd, run_id)
@@ -261,11 +325,13 @@ def test_a_deploy_without_its_hardware_fails_in_one_line_and_leaves_no_run_runni
 
 @pytest.mark.parametrize("stop", ["ctrl-c", "hardware-fault"])
 def test_the_episodes_a_deploy_finished_before_it_stopped_are_logged_on_its_run(smoke, monkeypatch, stop):
-    from envs.hardware.errors import HardwareError
+    from lever_flow.envs.hardware.errors import HardwareError
+
     from lever_flow import tracking
-    from lever_flow.workflow import deploy_stage, engine
+    from lever_flow.workflow import engine
     from lever_flow.workflow.errors import WorkflowError
     from lever_flow.workflow.kinds import Upstream
+    from lever_flow.workflow.stages import deploy as deploy_stage
 
     error, raised = {
         "ctrl-c": (KeyboardInterrupt(), KeyboardInterrupt),
@@ -309,7 +375,7 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
 def test_a_workflow_file_that_is_not_utf8_is_one_line_naming_its_line(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
-    from cli import app
+    from lever_flow.cli import app
 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "latin.yaml").write_bytes(
@@ -366,7 +432,7 @@ TRAIN = "name: x\nstages:\n  a: {kind: train}\n"
             ":3: stages.a.needs: stage 'a' needs unknown stage 'ghost'",
         ),
         ("name: x\nstages:\n  a: {kind: train}\n", ["b.agent.seed=1"], "'b' is not a stage"),
-        ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: Input should be"),
+        ("name: x\nstages:\n  a: {kind: teleport}\n", [], ":3: stages.a.kind: unknown kind 'teleport'"),
         ("name: x\nstages: {}\n", [], ":2: stages: Dictionary should have at least 1 item"),
         (  # PyBullet cannot randomise dynamics: refused here, not after the stages before it have trained
             "name: x\nstages:\n  a:\n    kind: train\n    params:\n"
@@ -550,7 +616,7 @@ def assert_refused(tmp_path, monkeypatch, content, overrides, message, command) 
     ``tmp_path`` (its default store): refused in one line holding ``message``, exit 2, nothing on stdout."""
     from typer.testing import CliRunner
 
-    from cli import app
+    from lever_flow.cli import app
 
     monkeypatch.chdir(tmp_path)
     for name in [name for name in os.environ if name.startswith("MLFLOW_")]:
@@ -660,7 +726,8 @@ def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_c
     # and runs 15 epochs (900 episodes): at 10 it failed start poses a few mrad off home (docs/benchmarks.md)
     import dataclasses
 
-    from envs.task import TaskConfig
+    from lever_flow.envs.task import TaskConfig
+
     from lever_flow.agent.config import AgentConfig, CollectorConfig
     from lever_flow.workflow.loader import load_workflow
 
@@ -867,9 +934,11 @@ def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_i
 def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as_mlflow_logged_it(
     tmp_path, monkeypatch
 ):
-    from envs.pybullet_sim import LeverPyBulletEnv
-    from lever_flow.workflow import engine, train_stage
+    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+
+    from lever_flow.workflow import engine
     from lever_flow.workflow.loader import load_workflow
+    from lever_flow.workflow.stages import train as train_stage
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -893,3 +962,35 @@ def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as
     logged = float(stage.data.params["pretrain.task.grasp_start_probability"])
     # the collector's, the test episodes' and the held-out episodes' envs: all of them
     assert len(shares) > 3 and set(shares) == {logged} == {0.2}
+
+
+def test_deploy_and_explain_load_a_train_runs_logged_policy_model_and_a_checkpoint_only_of_older_runs(
+    tmp_path, monkeypatch
+):
+    from lever_flow import tracking
+    from lever_flow.agent.agent import Agent
+    from lever_flow.agent.checkpoint import save_checkpoint
+    from lever_flow.agent.config import AgentConfig
+    from lever_flow.workflow import artefacts
+    from lever_flow.workflow.errors import WorkflowError
+    from lever_flow.workflow.stages.train import log_policy, logged_policy
+
+    monkeypatch.chdir(tmp_path)
+    tracking.configure(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    agent = Agent(AgentConfig(hidden_sizes=(8,)), 19, 1, 4, 5)
+    agent.observation_normalizer.update(torch.randn(40, 19) * 2 + 1)
+    with mlflow.start_run() as current:  # what a train stage logs now: the model, and no checkpoint here
+        log_policy(agent)
+    with mlflow.start_run() as older:  # a run from before the policy model carried the policy file
+        save_checkpoint(agent, tmp_path / "agent.pt")
+        mlflow.log_artifact(str(tmp_path / "agent.pt"), "checkpoint")
+    with mlflow.start_run() as empty:
+        pass
+    logged = {a.path for a in mlflow.MlflowClient().list_artifacts(current.info.run_id)}
+    assert artefacts.CHECKPOINT.split("/")[0] not in logged
+    states = torch.randn(6, 20)
+    for run in (current, older):
+        policy = logged_policy(run.info.run_id, str(tmp_path / run.info.run_id))
+        assert torch.equal(policy(states), agent.state_policy()(states))
+    with pytest.raises(WorkflowError, match=f"train run {empty.info.run_id} has neither a policy model"):
+        logged_policy(empty.info.run_id, str(tmp_path / "empty"))

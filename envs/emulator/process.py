@@ -10,8 +10,8 @@ import sys
 import tempfile
 import threading
 
-from envs.hardware.errors import HardwareError
-from envs.hardware.robot import HardwareConfig
+from lever_flow.envs.hardware.errors import HardwareError
+from lever_flow.envs.hardware.robot import HardwareConfig
 
 START_TIMEOUT = 60.0  # s for the emulator to load MuJoCo and open its ports
 
@@ -25,7 +25,7 @@ class EmulatorProcess:
     """
 
     def __init__(self, config: HardwareConfig, faults: tuple[str, ...] = (), late: float = 0.0) -> None:
-        command = [sys.executable, "-m", "cli", "emulate", "--adc-zero", str(config.adc_zero)]
+        command = [sys.executable, "-m", "lever_flow.cli", "emulate", "--adc-zero", str(config.adc_zero)]
         command += ["--rad-per-count", repr(config.rad_per_count), "--late", repr(late), "--exit-with-parent"]
         for fault in faults:
             command += ["--fault", fault]

@@ -1,7 +1,7 @@
 """Dynamixel Protocol 2.0 packets: CRC-16, byte stuffing, encoding, and a decoder for a byte stream.
 
-Written from the e-Manual (shared/reference/robot.md), independently of the SDK, so that the SDK talking
-to the emulator is a real test of both.
+Written from the ROBOTIS e-Manual (Protocol 2.0, XM430-W350), independently of the SDK, so that the SDK
+talking to the emulator is a real test of both.
 """
 
 from __future__ import annotations

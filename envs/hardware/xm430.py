@@ -1,6 +1,6 @@
 """The Dynamixel XM430-W350-T as both sides of the bus see it: control table, units, the gripper's gearing.
 
-Facts from the ROBOTIS e-Manual (shared/reference/robot.md); the driver and the emulator both read them
+Facts from the ROBOTIS e-Manual (XM430-W350, its control table); the driver and the emulator both read them
 here, so the emulator cannot drift from what the driver expects.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from envs.params import ARM_JOINT_NAMES
+from lever_flow.envs.params import ARM_JOINT_NAMES
 
 MODEL_NUMBER = 1020
 # The OpenMANIPULATOR-X bus: joint1..joint4, then the gripper.

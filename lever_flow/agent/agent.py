@@ -182,4 +182,6 @@ def make_replay(agent: Agent, env: gym.Env, size: int | None = None) -> Hindsigh
         reward_fn_of(env),
         agent.config.relabel_ratio,
         agent.replay_generator,
+        agent.config.n_step,
+        agent.config.gamma,
     )

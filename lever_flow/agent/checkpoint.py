@@ -1,5 +1,6 @@
 """Checkpoints: an agent saved whole (networks, optimisers, counters, random generators, and its replay if
-asked) as tensors and plain values only, loaded to resume or fine-tune, or read for its policy alone."""
+asked) as tensors and plain values only, loaded to resume or fine-tune, or read for its policy alone; and
+the policy saved alone (``save_policy``), as the logged policy model carries it."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.networks import StatePolicy
+from lever_flow.agent.networks import StatePolicy, make_state_policy
 
 AGENT_SETTINGS = frozenset(f.name for f in fields(AgentConfig))
 
@@ -26,11 +27,12 @@ class CheckpointError(ValueError):
 
 
 CHECKPOINT_KEYS = ("config", "sizes", "loss", "observation_normalizer", "goal_normalizer")
+POLICY_KEYS = ("config", "sizes", "policy")  # a policy file's (``save_policy``)
 
 
-def read_checkpoint(path: str | Path) -> dict:
-    """The state ``save_checkpoint`` wrote to ``path``; a ``CheckpointError`` naming the file if it is not
-    one."""
+def read_checkpoint(path: str | Path, keys: tuple[str, ...] = CHECKPOINT_KEYS) -> dict:
+    """The state ``save_checkpoint`` (or, with ``keys=POLICY_KEYS``, ``save_policy``) wrote to ``path``; a
+    ``CheckpointError`` naming the file if it is not one."""
     if not Path(path).is_file():
         raise CheckpointError(f"no checkpoint at {path}")
     try:  # tensors and plain values only: a checkpoint from a shared store never runs code
@@ -45,10 +47,14 @@ def read_checkpoint(path: str | Path) -> dict:
         ) from None
     except Exception as error:  # the unpickler fails on other files with whatever it met first
         raise CheckpointError(f"{path}: not a lever-flow checkpoint ({type(error).__name__})") from None
-    missing = [key for key in CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
+    _require(path, state, keys)
+    return state
+
+
+def _require(path: str | Path, state, keys: tuple[str, ...]) -> None:
+    missing = [key for key in keys if not isinstance(state, dict) or key not in state]
     if missing:
         raise CheckpointError(f"{path}: not a lever-flow checkpoint (it has no {', '.join(missing)})")
-    return state
 
 
 def numpy_rng_to_plain(state: tuple) -> dict:
@@ -154,14 +160,45 @@ def _saved_config(state: dict) -> AgentConfig:
     return AgentConfig(**{**saved, "hidden_sizes": tuple(saved["hidden_sizes"])})
 
 
+def save_policy(agent: Agent, path: str | Path) -> None:
+    """The policy artefact alone, as tensors and plain values: the agent's settings and sizes and the
+    ``StatePolicy``'s weights and normaliser statistics (no critic, optimisers or replay)."""
+    sizes = (agent.observation_size, agent.goal_size, agent.action_size, agent.horizon)
+    torch.save(
+        {"config": asdict(agent.config), "sizes": sizes, "policy": agent.state_policy().state_dict()}, path
+    )
+
+
 def load_policy(path: str | Path) -> StatePolicy:
-    """The policy artefact of a checkpoint (state -> action), for inference, leaving the process's random
-    generators as they were (building the networks draws initial weights; the saved ones replace them)."""
-    state = read_checkpoint(path)
+    """The policy artefact (state -> action) of a policy file or of a whole checkpoint, for inference,
+    leaving the process's random generators as they were (building the networks draws initial weights;
+    the saved ones replace them)."""
+    state = read_checkpoint(path, keys=("config", "sizes"))
+    whole = "policy" not in state
+    _require(path, state, CHECKPOINT_KEYS if whole else POLICY_KEYS)
+    config = _saved_config(state)
     with torch.random.fork_rng(devices=[]):
-        agent = Agent(_saved_config(state), *state["sizes"])
-    agent.load_networks(state)
-    return agent.state_policy()
+        if whole:
+            agent = Agent(config, *state["sizes"])
+        else:
+            observation_size, goal_size, action_size, _ = state["sizes"]
+            policy = make_state_policy(
+                observation_size,
+                goal_size,
+                action_size,
+                config.hidden_sizes,
+                config.norm_clip,
+                config.norm_eps,
+            )
+    if whole:
+        agent.load_networks(state)
+        return agent.state_policy()
+    try:
+        policy.load_state_dict(state["policy"])
+    except (RuntimeError, TypeError) as error:  # tensors of other names or shapes than its settings make
+        first = str(error).strip().splitlines()[0]
+        raise CheckpointError(f"{path}: its policy does not fit its settings ({first})") from None
+    return policy
 
 
 def fine_tune_agent(path: str | Path, config: AgentConfig) -> Agent:

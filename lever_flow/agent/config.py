@@ -23,6 +23,9 @@ class DemonstrationConfig:
     episodes: StrictInt = 100  # oracle episodes the demonstrate stage records
     batch_share: float = 0.25  # share of every batch drawn from the demonstrations, HER-relabelled too
     bc_weight: float = 1.0  # weight of the Q-filtered behaviour cloning in the actor's loss
+    # clone only where the critic rates the demonstrated action above the actor's (Nair et al.); off, every
+    # demonstration row is cloned (a critic that is wrong far from any reward cannot veto it there)
+    q_filter: bool = True
 
     def __post_init__(self):
         if not 1 <= self.episodes <= 100_000:
@@ -63,6 +66,9 @@ class AgentConfig:
     gripper_action_l2: float = 1.0
     noise_eps: float = 0.2  # std of Gaussian exploration noise on the actor's action
     random_eps: float = 0.18  # probability of a uniformly random action instead
+    # n-step returns (ours; DDPGfD's, Vecerik et al. 2017): each target sums n rewards before it
+    # bootstraps, so value reaches a home start 40-60 steps before its reward in 1/n the target updates
+    n_step: StrictInt = 1
     replay_k: StrictInt = 4  # HER "future" relabelling: k relabelled per real goal, ratio k/(k+1) = 0.8
     batch_size: StrictInt = 256
     hidden_sizes: tuple[StrictInt, ...] = (256, 256, 256)  # actor 20->256->256->256->4, critic 24->...->1
@@ -117,6 +123,10 @@ class AgentConfig:
             raise ValueError(f"seed={self.seed} must not be negative")
         if not 0.0 <= self.upstream_replay_share < 1.0:
             raise ValueError(f"upstream_replay_share={self.upstream_replay_share} must be in [0, 1)")
+        if not 1 <= self.n_step <= 1_000:
+            raise ValueError(f"n_step={self.n_step} must be 1 to 1,000")
+        if self.n_step > 1 and self.algorithm != "ddpg":
+            raise ValueError(f"n_step={self.n_step} needs algorithm ddpg (td3 bootstraps one step)")
         if self.episodes_per_epoch % self.episodes_per_cycle:
             raise ValueError(
                 f"episodes_per_epoch={self.episodes_per_epoch} is not a multiple of "

@@ -14,6 +14,7 @@ from torchrl.objectives import DDPGLoss, TD3Loss
 from torchrl.objectives.value import TD0Estimator
 
 from lever_flow.agent.config import AgentConfig
+from lever_flow.agent.her import BOOTSTRAP
 
 DEMONSTRATION = "demonstration"  # batch key, [batch] bool: the row was drawn from the demonstrations
 
@@ -23,13 +24,15 @@ def q_filtered_cloning(
     tensordict: TensorDictBase,
     demonstration_value: torch.Tensor,
     policy_value: torch.Tensor,
+    q_filter: bool = True,
 ) -> tuple[torch.Tensor, dict]:
     """Behaviour cloning with the Q-filter (Nair et al. 2018): the mean over the batch's demonstration rows
     of 1[Q(s, a_demo) > Q(s, pi(s))] ||pi(s) - a_demo||^2, with ``action`` = pi(s) and both values from the
-    current critic; the filter passes no gradient. Also the share of demonstration rows it let through."""
+    current critic; the filter passes no gradient (without ``q_filter`` every demonstration row is cloned).
+    Also the share of demonstration rows it let through."""
     shown = tensordict.get(DEMONSTRATION)
     with torch.no_grad():
-        passed = shown & (demonstration_value > policy_value)
+        passed = shown & (demonstration_value > policy_value) if q_filter else shown
     squared = (action - tensordict.get("action")).square().sum(-1)
     rows = shown.sum().clamp(min=1)
     loss = (squared * passed).sum() / rows
@@ -94,7 +97,7 @@ class HERDDPGLoss(DDPGLoss):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
         _clipped_estimator(self, self.actor_critic, config)
         self.action_l2 = (config.action_l2, config.gripper_action_l2)
-        self.bc_weight = config.demonstrations.bc_weight
+        self.bc_weight, self.q_filter = config.demonstrations.bc_weight, config.demonstrations.q_filter
         # held in a tuple so that they are not registered: their parameters are the loss's target buffers.
         # TorchRL warns when target parameters are read before a ``SoftUpdate`` is made for this loss; the
         # agent makes it right after
@@ -118,6 +121,8 @@ class HERDDPGLoss(DDPGLoss):
             next_observation, next_goal = self._inputs(tensordict, ("next",))
             next_action = target_actor(next_observation, next_goal)
             next_value = target_critic(next_observation, next_goal, next_action)
+            if BOOTSTRAP in tensordict.keys(include_nested=True):  # n-step rows: gamma^m Q'(s_t+m)
+                next_value = next_value * tensordict.get(BOOTSTRAP)
             target = self.value_estimator.value_estimate(tensordict, next_value=next_value).squeeze(-1)
         observation, goal = self._inputs(tensordict)
         predicted = self.value_network.module(
@@ -144,7 +149,7 @@ class HERDDPGLoss(DDPGLoss):
         loss = -q.mean() + action_penalty(action, self.action_l2)
         if demonstration_value is None:
             return loss, {}
-        cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q.detach())
+        cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q.detach(), self.q_filter)
         return loss + self.bc_weight * cloning, info
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -180,7 +185,7 @@ class HERTD3Loss(TD3Loss):
         )
         _clipped_estimator(self, None, config)
         self.action_l2 = (config.action_l2, config.gripper_action_l2)
-        self.bc_weight = config.demonstrations.bc_weight
+        self.bc_weight, self.q_filter = config.demonstrations.bc_weight, config.demonstrations.q_filter
 
     def actor_loss(
         self, tensordict: TensorDictBase, demonstration_value: torch.Tensor | None = None
@@ -198,7 +203,9 @@ class HERTD3Loss(TD3Loss):
         loss = -q_first.mean() + action_penalty(action, self.action_l2)
         if demonstration_value is None:
             return loss, {}
-        cloning, info = q_filtered_cloning(action, tensordict, demonstration_value, q_first.detach())
+        cloning, info = q_filtered_cloning(
+            action, tensordict, demonstration_value, q_first.detach(), self.q_filter
+        )
         return loss + self.bc_weight * cloning, info
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

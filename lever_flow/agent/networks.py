@@ -65,7 +65,7 @@ class GoalPolicy(nn.Module):
 
 
 class StatePolicy(nn.Module):
-    """The policy artefact: the 20-dim state (in docs/task.md's order: 19 observation entries, then the goal)
+    """The policy artefact: the 20-dim state (in docs/spec.md's order: 19 observation entries, then the goal)
     -> the 4-dim action. Plain ``torch.nn.Module``, exportable with ``torch.export``, explainable by SHAP."""
 
     def __init__(self, policy: GoalPolicy, observation_size: int):
@@ -74,3 +74,20 @@ class StatePolicy(nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         return self.policy(state[..., : self.observation_size], state[..., self.observation_size :])
+
+
+def make_state_policy(
+    observation_size: int,
+    goal_size: int,
+    action_size: int,
+    hidden: tuple[int, ...],
+    norm_clip: float,
+    norm_eps: float,
+) -> StatePolicy:
+    """A fresh policy artefact of these sizes and settings (its weights drawn as a new actor's)."""
+    policy = GoalPolicy(
+        Normalizer(observation_size, norm_clip, norm_eps),
+        Normalizer(goal_size, norm_clip, norm_eps),
+        Actor(observation_size, goal_size, action_size, hidden),
+    )
+    return StatePolicy(policy, observation_size).eval()

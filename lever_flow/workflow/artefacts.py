@@ -5,8 +5,13 @@ downstream stages, ``lever-flow view`` and the benchmarks read. (Inside a folder
 WORKFLOW = "workflow.yaml"  # the resolved workflow, overrides applied, on the workflow run
 
 # a train stage: the agent whole (networks, optimisers, counters, replay), and its policy as an MLflow model
+# that carries the policy alone as an extra file (``save_policy``), what deploy and explain load (MLflow
+# copies a model's extra files into its extra_files/ folder)
 CHECKPOINT = "checkpoint/agent.pt"
+REGISTERED_MODEL = "lever-flow-policy"  # the Model Registry's model whose versions the policies become
 POLICY_MODEL = "policy"
+POLICY_FILE = "policy.pt"
+POLICY_IN_MODEL = f"extra_files/{POLICY_FILE}"
 TEST_EPISODES_DIR = "test_episodes"  # the paper's five test episodes, reviewed
 
 DEMONSTRATIONS = "demonstrations/episodes.npz"  # a demonstrate stage's (``Demonstrations.save``)

@@ -15,7 +15,7 @@ from mlflow.entities import RunStatus
 from lever_flow import owners, stopping, tracking
 from lever_flow.tracking import ERROR_TAG
 from lever_flow.workflow import artefacts
-from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError
+from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError, error_line
 from lever_flow.workflow.kinds import KINDS, StageRunner, Upstream
 from lever_flow.workflow.loader import LoadedWorkflow, dump_workflow
 
@@ -156,7 +156,7 @@ def run_workflow(
     # second without the runners' imports (torch, TorchRL, SHAP: seconds more)
     for name in order if only is None else [only]:
         _stage_runner(workflow.stages[name].kind)
-    experiment_id = tracking.experiment_id(workflow.name)
+    experiment_id = tracking.experiment_id(workflow.name, workflow.description)
     code = tracking.code_version()
     outcomes: dict[str, StageOutcome] = {}
     hashes: dict[str, str] = {}
@@ -210,7 +210,14 @@ def run_workflow(
             # not `with`: it would mark the run FAILED on Ctrl-C too; below, both end it as the parent
             current, child = (
                 name,
-                mlflow.start_run(experiment_id=experiment_id, run_name=name, nested=True, tags=tags),
+                # with MLflow's system metrics (CPU, memory) of the runs that compute: a slow one says why
+                mlflow.start_run(
+                    experiment_id=experiment_id,
+                    run_name=name,
+                    nested=True,
+                    tags=tags,
+                    log_system_metrics=cached is None,
+                ),
             )
             mlflow.log_params(tracking.flatten(_plain(params), name))
             for need in upstream:  # lineage: which run each input came from
@@ -289,14 +296,6 @@ def _check_unchanged(loaded: LoadedWorkflow, run_id: str, only: str | None) -> N
             f"{key}={now.get(key)}, but workflow run {run_id} ran with {key}={before.get(key)}: a resumed "
             "run keeps its parameters (drop the override or edit, or start a new run without --resume)"
         )
-
-
-def error_line(error: BaseException) -> str:
-    """An error in one line: a ``WorkflowError``'s message as it is, anything else with its type."""
-    text = next(iter(str(error).strip().splitlines()), "")
-    if isinstance(error, WorkflowError):
-        return text
-    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 def stage_results(run_id: str) -> list[tuple[mlflow.entities.Run, dict[str, float]]]:

@@ -31,3 +31,11 @@ class Interrupted(KeyboardInterrupt):
     def __init__(self, run_id: str, stage: str | None):
         super().__init__()
         self.run_id, self.stage = run_id, stage
+
+
+def error_line(error: BaseException) -> str:
+    """An error in one line: a ``WorkflowError``'s message as it is, anything else with its type."""
+    text = next(iter(str(error).strip().splitlines()), "")
+    if isinstance(error, WorkflowError):
+        return text
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__

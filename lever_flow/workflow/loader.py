@@ -10,7 +10,7 @@ from typing import Any
 import pydantic
 import yaml
 
-from lever_flow.workflow.errors import WorkflowError
+from lever_flow.workflow.errors import KeyedValueError, WorkflowError
 from lever_flow.workflow.kinds import KINDS, unmet_need, unusable_need
 from lever_flow.workflow.schema import Workflow
 
@@ -200,6 +200,7 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
     if not isinstance(document, dict):
         raise WorkflowError(f"{path}: a workflow is a mapping with 'name' and 'stages'")
     workflow = _validated(origin, document)  # the file's own structure: overrides only set params
+    _check_kinds(origin, workflow)
     _check_needed_kinds(origin, workflow)
     for override in overrides:
         _override(document, override, origin)
@@ -207,17 +208,48 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         workflow = _validated(origin, document)
     params: dict[str, Any] = {}
     for name, stage in workflow.stages.items():
-        kind = KINDS.get(stage.kind)
-        if kind is not None:
-            try:
-                params[name] = kind.params.model_validate(stage.params)
-            except pydantic.ValidationError as error:
-                raise _error(origin, ("stages", name, "params"), error) from None
-        else:
-            params[name] = stage.params
-    _check_explained_episodes(origin, workflow, params)
-    _check_demonstrations(origin, workflow, params)
+        try:
+            params[name] = KINDS[stage.kind].params.model_validate(stage.params)
+        except pydantic.ValidationError as error:
+            raise _error(origin, ("stages", name, "params"), error) from None
+    _check_against_needs(origin, workflow, params)
     return LoadedWorkflow(path, workflow, params, document)
+
+
+def load_stage_params(kind: str, overrides: list[str] | tuple[str, ...], command: str) -> Any:
+    """The parameters of a lone stage of ``kind`` (``lever-flow deploy``), its defaults with ``-S
+    KIND.key.path=value`` overrides; bad ones are one line naming ``command`` and the override."""
+    document = {"name": kind, "stages": {kind: {"kind": kind, "params": {}}}}
+    origin = _Origin(Path(command), {})
+    for override in overrides:
+        _override(document, override, origin)
+    try:
+        return KINDS[kind].params.model_validate(document["stages"][kind]["params"])
+    except pydantic.ValidationError as error:
+        raise _error(origin, ("stages", kind, "params"), error) from None
+
+
+def _check_kinds(origin: _Origin, workflow: Workflow) -> None:
+    for name, stage in workflow.stages.items():
+        if stage.kind not in KINDS:
+            key = ("stages", name, "kind")
+            raise WorkflowError(
+                f"{origin.where(key)}: {'.'.join(key)}: unknown kind {stage.kind[:40]!r}; expected one of "
+                f"{', '.join(KINDS)}"
+            )
+
+
+def _check_against_needs(origin: _Origin, workflow: Workflow, params: dict) -> None:
+    """Each kind's own check of a stage against the stages it needs (``StageKind.check``)."""
+    for name, stage in workflow.stages.items():
+        check = KINDS[stage.kind].check
+        if check is None:
+            continue
+        try:
+            check(params[name], {n: (workflow.stages[n].kind, params[n]) for n in stage.needs})
+        except KeyedValueError as error:
+            key = ("stages", name, "params", *error.key)
+            raise WorkflowError(f"{origin.where(key)}: {'.'.join(key)}: {error}") from None
 
 
 def _check_needed_kinds(origin: _Origin, workflow: Workflow) -> None:
@@ -225,9 +257,7 @@ def _check_needed_kinds(origin: _Origin, workflow: Workflow) -> None:
     uses, one of each (``StageKind.uses``): refused here, with the line, rather than after the stages
     before it have trained."""
     for name, stage in workflow.stages.items():
-        kind = KINDS.get(stage.kind)
-        if kind is None:
-            continue
+        kind = KINDS[stage.kind]
         key = ("stages", name, "needs")  # or the stage's line, if it has no needs
         where = f"{origin.where(key)}: {'.'.join(key)}"
         kinds = [workflow.stages[n].kind for n in stage.needs]
@@ -245,51 +275,3 @@ def _check_needed_kinds(origin: _Origin, workflow: Workflow) -> None:
                     f"{where}: the {stage.kind} stage can use one {used} stage, not "
                     f"{' and '.join(map(repr, of_kind))}"
                 )
-
-
-def _check_explained_episodes(origin: _Origin, workflow: Workflow, params: dict) -> None:
-    """An explain stage's episodes must be among those its deploy stage runs: refused here, with the line,
-    rather than after the workflow's training."""
-    for name, stage in workflow.stages.items():
-        if stage.kind != "explain":
-            continue
-        explain = params[name]
-        for need in stage.needs:
-            if workflow.stages[need].kind != "deploy":
-                continue
-            count = len(params[need].episodes)
-            for key, episodes in (
-                ("explained_episode", [explain.explained_episode]),
-                ("background_episodes", explain.background_episodes or []),
-            ):
-                beyond = [i for i in episodes if i >= count]
-                if beyond:
-                    dotted = ("stages", name, "params", key)
-                    raise WorkflowError(
-                        f"{origin.where(dotted)}: {'.'.join(dotted)}: episode {beyond[0]} is not "
-                        f"among the {count} episodes (0-{count - 1}) of deploy stage {need!r}"
-                    )
-
-
-def _check_demonstrations(origin: _Origin, workflow: Workflow, params: dict) -> None:
-    """A train stage that needs a demonstrate stage trains on its episodes: of its horizon, and with a
-    share of every batch left to its own episodes (and the upstream stage's replay, if it fine-tunes)."""
-    for name, stage in workflow.stages.items():
-        if stage.kind != "train":
-            continue
-        kinds = {workflow.stages[n].kind: n for n in stage.needs}
-        if "demonstrate" not in kinds:
-            continue
-        train, demonstrate = params[name], params[kinds["demonstrate"]]
-        if train.task.horizon != demonstrate.task.horizon:
-            key = ("stages", name, "params", "task", "horizon")
-            raise WorkflowError(
-                f"{origin.where(key)}: {'.'.join(key)}: horizon={train.task.horizon}, but the demonstrations "
-                f"of stage {kinds['demonstrate']!r} have horizon={demonstrate.task.horizon} (one replay, one "
-                "horizon)"
-            )
-        try:
-            train.agent.check_demonstration_share(upstream="train" in kinds)
-        except ValueError as error:
-            key = ("stages", name, "params", "agent", "demonstrations", "batch_share")
-            raise WorkflowError(f"{origin.where(key)}: {'.'.join(key)}: {error}") from None

@@ -20,14 +20,13 @@ from pydantic import (
     model_validator,
 )
 
-from envs import BACKENDS, check_randomization
-from envs.hardware.robot import HardwareConfig
-from envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
 from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
+from lever_flow.envs import BACKENDS, check_randomization
+from lever_flow.envs.hardware.robot import HardwareConfig
+from lever_flow.envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
+from lever_flow.explain.config import Masker
+from lever_flow.workflow import artefacts
 from lever_flow.workflow.errors import KeyedValueError
-
-StageKindName = Literal["demonstrate", "train", "deploy", "explain"]
-
 
 Backend = Literal[tuple(BACKENDS)]  # the simulators envs/ offers
 
@@ -84,6 +83,8 @@ class TrainParams(BaseModel):
     task: TaskConfig = TaskConfig()
     # held-out seeded episodes scored after training
     eval_episodes: Annotated[StrictInt, Field(ge=1, le=10_000)] = 100
+    # the registered model (MLflow's Model Registry) whose new version the stage's policy becomes
+    registered_model: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,100}$")] = artefacts.REGISTERED_MODEL
 
     @field_validator("collector")
     @classmethod
@@ -122,7 +123,7 @@ class DeployParams(BaseModel):
     @classmethod
     def _faults(cls, faults: list[str]) -> list[str]:
         if faults:  # the emulator's module loads MuJoCo: only when there is a fault to check
-            from envs.emulator.server import Fault
+            from lever_flow.envs.emulator.server import Fault
 
             for fault in faults:
                 Fault.parse(fault)
@@ -159,12 +160,6 @@ class DeployParams(BaseModel):
         return self
 
 
-# how the second estimator masks features: one by one (Shapley values, the independence DeepExplainer
-# assumes), or in the hierarchy of the background's feature correlations, so that correlated features
-# enter coalitions together (Owen values)
-Masker = Literal["independent", "correlation"]
-
-
 class SecondEstimatorParams(BaseModel):
     """shap's model-agnostic PermutationExplainer, run beside DeepExplainer on the same background."""
 
@@ -199,7 +194,7 @@ class ExplainParams(BaseModel):
 
 class Stage(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    kind: StageKindName
+    kind: str  # one of kinds.KINDS (the loader checks it: the registry is built on this module)
     needs: list[str] = []
     params: dict[str, Any] = {}
 

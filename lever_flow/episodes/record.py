@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs.kinematics import heading_to
-from envs.lever_env import LeverEnv
-from envs.task import ACTION_NAMES, START_KINDS, STATE_NAMES, handle_position
+from lever_flow.envs.kinematics import heading_to
+from lever_flow.envs.lever_env import LeverEnv
+from lever_flow.envs.task import ACTION_NAMES, START_KINDS, STATE_NAMES, handle_position
 
 LEVER_ANGLE = STATE_NAMES.index("lever_angle")
 # A failed episode that ends within this many thresholds of its goal is a near miss: the policy got the
@@ -28,7 +28,7 @@ EE_MINUS_LEVER = slice(STATE_NAMES.index("ee_minus_lever_x"), STATE_NAMES.index(
 
 @dataclass
 class EpisodeRecord:
-    """Per-step arrays of one episode. ``states[t]`` is the 20-dim state (docs/task.md) the policy saw before
+    """Per-step arrays of one episode. ``states[t]`` is the 20-dim state (docs/spec.md) the policy saw before
     ``actions[t]``; ``states[-1]`` is the final state, so there is one more state than actions."""
 
     states: np.ndarray  # (T + 1, 20) float32
@@ -38,10 +38,16 @@ class EpisodeRecord:
     times: np.ndarray  # (T + 1,) s since the episode started (wall clock on hardware)
     options: dict = field(default_factory=dict)  # the reset options that fixed the initial conditions
     threshold: float = 0.025  # rad: the task's success threshold
+    # (T + 1,) |lever angle - goal| as the env measured it (its info's lever_angle_error: the angle without
+    # the observation noise the states carry under randomisation), rad; None for a record saved before
+    lever_errors: np.ndarray | None = None
 
     @property
     def errors(self) -> np.ndarray:
-        """|lever angle - goal| at every state, rad."""
+        """|lever angle - goal| at every state, rad: what the env judges success by (the states' own angle,
+        for records saved before the env's was kept). Success, reaching and near misses all read this."""
+        if self.lever_errors is not None:
+            return self.lever_errors
         return np.abs(self.states[:, LEVER_ANGLE] - self.states[:, GOAL_ANGLE])
 
     @property
@@ -85,6 +91,7 @@ class EpisodeRecord:
             times=self.times,
             options=json.dumps(plain_json(self.options)),
             threshold=self.threshold,
+            **({"lever_errors": self.lever_errors} if self.lever_errors is not None else {}),
             state_names=np.array(STATE_NAMES),
             action_names=np.array(ACTION_NAMES),
         )
@@ -100,6 +107,7 @@ class EpisodeRecord:
                 times=data["times"],
                 options=json.loads(str(data["options"])),
                 threshold=float(data["threshold"]),
+                lever_errors=data["lever_errors"] if "lever_errors" in data else None,
             )
 
 
@@ -121,15 +129,16 @@ def run_episode(
 ) -> EpisodeRecord:
     """Run ``policy`` (20-dim state -> 4-dim action, e.g. ``StatePolicy``) for one whole episode."""
     obs, info = env.reset(seed=seed, options=options)
-    states, actions, rewards, end_effector, times = [], [], [], [], []
+    states, actions, rewards, end_effector, times, lever_errors = [], [], [], [], [], []
     start = time.perf_counter()
 
-    def observe(obs) -> None:
+    def observe(obs, info) -> None:
         states.append(np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32))
         end_effector.append(states[-1][EE_MINUS_LEVER] + states[-1][LEVER_BASE])
         times.append(time.perf_counter() - start)
+        lever_errors.append(info["lever_angle_error"])
 
-    observe(obs)
+    observe(obs, info)
     done = False
     while not done:
         with torch.no_grad():
@@ -137,7 +146,7 @@ def run_episode(
         obs, reward, terminated, truncated, info = env.step(action)
         actions.append(action.astype(np.float32))
         rewards.append(reward)
-        observe(obs)
+        observe(obs, info)
         done = terminated or truncated
     return EpisodeRecord(
         states=np.stack(states),
@@ -152,6 +161,7 @@ def run_episode(
             **({"seed": seed} if seed is not None else {}),
         },
         threshold=env.config.success_threshold,
+        lever_errors=np.asarray(lever_errors),
     )
 
 

@@ -14,16 +14,24 @@ import torch
 from mlflow.models import ModelSignature
 from mlflow.types import Schema, TensorSpec
 
-from envs import env_class
-from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
 from lever_flow import tracking
 from lever_flow.agent.agent import Agent, TrainingDiverged
-from lever_flow.agent.checkpoint import CheckpointError, fine_tune_agent, load_agent, save_checkpoint
+from lever_flow.agent.checkpoint import (
+    CheckpointError,
+    fine_tune_agent,
+    load_agent,
+    load_policy,
+    save_checkpoint,
+    save_policy,
+)
 from lever_flow.agent.loop import EpochMetrics, held_out_seeds, train
-from lever_flow.demonstrations import Demonstrations
-from lever_flow.episodes import run_episode, run_episodes, summary
-from lever_flow.review import log_episodes
-from lever_flow.workflow import artefacts
+from lever_flow.agent.networks import StatePolicy
+from lever_flow.envs import env_class
+from lever_flow.envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
+from lever_flow.episodes.demonstrations import Demonstrations
+from lever_flow.episodes.record import run_episode, run_episodes, summary
+from lever_flow.episodes.review import episodes_dataset, log_episodes
+from lever_flow.workflow import artefacts, registry
 from lever_flow.workflow.errors import WorkflowError
 from lever_flow.workflow.kinds import Upstream, upstream_of_kind
 from lever_flow.workflow.schema import TrainParams
@@ -60,7 +68,7 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
         demonstrations = None
         shown = upstream_of_kind(upstream, "demonstrate")
         if shown is not None:  # learn from the oracle's episodes too (the engine tags their run)
-            from lever_flow.workflow.demonstrate_stage import demonstrations_dataset
+            from lever_flow.workflow.stages.demonstrate import demonstrations_dataset
 
             recorded = Demonstrations.load(
                 mlflow.artifacts.download_artifacts(
@@ -110,16 +118,31 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
         if not result.history:
             save_checkpoint(agent, path, include_replay=True)
             mlflow.log_artifact(str(path), artifact_path=Path(artefacts.CHECKPOINT).parent.as_posix())
-        log_policy(agent)
+        model = log_policy(agent)
     policy = agent.state_policy()
     with contextlib.closing(make_env()) as env:
-        held_out = summary(run_episodes(env, policy, seeds))
+        held_out_records = run_episodes(env, policy, seeds)
+        held_out = summary(held_out_records)
         # the paper's test episodes fix the initial conditions; the seed fixes any randomised dynamics
         test = [run_episode(env, policy, seed=i, options=o) for i, o in enumerate(PAPER_TEST_EPISODES)]
     mlflow.log_metrics({tracking.EVAL_PREFIX + k: v for k, v in held_out.items()}, step=agent.epoch)
+    mlflow.log_input(episodes_dataset(held_out_records, HELD_OUT_DATASET), context="evaluation")
+    mlflow.log_input(episodes_dataset(test, TEST_DATASET), context="evaluation")
     test_summary = log_episodes(test, artefacts.TEST_EPISODES_DIR)
     mlflow.log_metrics({tracking.TEST_PREFIX + k: v for k, v in test_summary.items()}, step=agent.epoch)
+    run = mlflow.get_run(mlflow.active_run().info.run_id)
+    version_tags = {
+        "workflow": mlflow.get_experiment(run.info.experiment_id).name,  # a workflow's experiment is its own
+        "stage": run.data.tags.get(tracking.tag("stage"), run.info.run_name),
+        "simulator": params.backend,
+        "held_out_success": f"{held_out['success_rate']:.3f}",
+    }
+    registry.register_policy(model.model_uri, params.registered_model, version_tags)
     return {tracking.METRIC_EVAL_SUCCESS: held_out["success_rate"]}
+
+
+HELD_OUT_DATASET = "held-out episodes"  # MLflow dataset names: what scored a train run
+TEST_DATASET = "the paper's test episodes"
 
 
 def checkpoint_of(run_id: str, load, *args):
@@ -166,12 +189,40 @@ POLICY_SIGNATURE = ModelSignature(
 )
 
 
-def log_policy(agent: Agent) -> None:
-    """The policy artefact as an MLflow model (torch.export, dynamic batch: the example has two rows)."""
-    mlflow.pytorch.log_model(
-        agent.state_policy(),
-        name=artefacts.POLICY_MODEL,
-        signature=POLICY_SIGNATURE,
-        input_example=torch.zeros(2, STATE_SIZE),
-        pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
-    )
+def log_policy(agent: Agent) -> mlflow.models.model.ModelInfo:
+    """The policy artefact as an MLflow model (torch.export, dynamic batch: the example has two rows), with
+    the policy file that deploy and explain load from it (``torch.export.load`` may unpickle what the
+    archive holds; the policy file is tensors and plain values, read as checkpoints are)."""
+    with tempfile.TemporaryDirectory() as workdir:
+        policy_file = Path(workdir) / artefacts.POLICY_FILE
+        save_policy(agent, policy_file)
+        return mlflow.pytorch.log_model(
+            agent.state_policy(),
+            name=artefacts.POLICY_MODEL,
+            signature=POLICY_SIGNATURE,
+            input_example=torch.zeros(2, STATE_SIZE),
+            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+            extra_files=[str(policy_file)],
+        )
+
+
+def logged_policy(run_id: str, workdir: str) -> StatePolicy:
+    """The policy a train run logged as its MLflow model; of a run logged before its model carried the
+    policy file, the policy of its checkpoint. One line naming the run if neither is there or loads."""
+    try:
+        path = registry.policy_file(f"runs:/{run_id}/{artefacts.POLICY_MODEL}", workdir)
+    except mlflow.exceptions.MlflowException:  # no model at all
+        path = None
+    if path is None:
+        try:
+            path = mlflow.artifacts.download_artifacts(
+                run_id=run_id, artifact_path=artefacts.CHECKPOINT, dst_path=workdir
+            )
+        except mlflow.exceptions.MlflowException:
+            raise WorkflowError(
+                f"train run {run_id} has neither a policy model ({artefacts.POLICY_MODEL}) nor a checkpoint"
+            ) from None
+    try:
+        return load_policy(path)
+    except CheckpointError as error:  # damaged, or planted in a shared store
+        raise WorkflowError(f"the policy of train run {run_id}: {error}") from None

@@ -12,7 +12,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from lever_flow.explain import Attributions, shap  # noqa: E402  (shap as explain imports it)
+from lever_flow.explain.attributions import Attributions, shap  # noqa: E402  (shap as explain imports it)
 
 RED, BLUE = plt.get_cmap("Reds"), plt.get_cmap("Blues")
 

@@ -18,9 +18,9 @@ import torch
 from scipy.stats import spearmanr
 from torch import nn
 
-from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.agent.networks import StatePolicy
-from lever_flow.workflow.schema import Masker
+from lever_flow.envs.task import ACTION_NAMES, STATE_NAMES
+from lever_flow.explain.config import Masker
 
 # shap's numba kernels compile for ~6 s in every process that explains, and at our sizes (a 100-step episode,
 # 20 features, 400 background states) they run no faster compiled (benchmarks/explain_speed.py): shap is
@@ -140,7 +140,7 @@ def permutation_attributions(
 ) -> Attributions:
     """PermutationExplainer attributions on the same background (at most ``background_samples`` of its
     rows, drawn by shap): model-agnostic estimates from ``max_evals`` model evaluations per step, whose
-    sums match the outputs exactly. ``masker``: see ``schema.Masker``."""
+    sums match the outputs exactly. ``masker``: see ``config.Masker``."""
 
     def predict(x: np.ndarray) -> np.ndarray:
         return _outputs(model, x)

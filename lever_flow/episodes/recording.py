@@ -13,11 +13,11 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from envs.kinematics import heading_to
-from envs.params import ARM, LEVER, LEVER_PIVOT_HEIGHT, LEVER_STICK_WIDTH
-from envs.task import ACTION_NAMES, handle_position
-from lever_flow.episodes import GOAL_ANGLE, LEVER_ANGLE, LEVER_BASE, EpisodeRecord
-from lever_flow.scene import Shapes, arm_poses, lever_poses, shapes
+from lever_flow.envs.kinematics import heading_to
+from lever_flow.envs.params import ARM, LEVER, LEVER_PIVOT_HEIGHT, LEVER_STICK_WIDTH
+from lever_flow.envs.task import ACTION_NAMES, handle_position
+from lever_flow.episodes.record import GOAL_ANGLE, LEVER_ANGLE, LEVER_BASE, EpisodeRecord
+from lever_flow.episodes.scene import Shapes, arm_poses, lever_poses, shapes
 
 RERUN_APP_ID = "lever-flow"
 STEP_TIMELINE = "step"  # the Rerun timeline every per-step value is logged on

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.kinematics import heading_to
-from envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_JOINT_NAMES, LEVER, Box, Model, Sphere
-from envs.task import STATE_NAMES
+from lever_flow.envs.kinematics import heading_to
+from lever_flow.envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_JOINT_NAMES, LEVER, Box, Model, Sphere
+from lever_flow.envs.task import STATE_NAMES
 
 Pose = tuple[np.ndarray, np.ndarray]  # quaternion (x, y, z, w), position
 _ARM_JOINTS = [(name, STATE_NAMES.index(f"{name}_pos")) for name in (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)]
@@ -100,7 +100,7 @@ def arm_poses(state: np.ndarray) -> dict[str, Pose]:
 
 
 def lever_poses(lever_position: np.ndarray, lever_angle: float) -> dict[str, Pose]:
-    """The lever's links: its base at ``lever_position``, its plane the arm's (docs/task.md)."""
+    """The lever's links: its base at ``lever_position``, its plane the arm's (docs/spec.md)."""
     heading = heading_to(lever_position)
     root = (_axis_angle((0, 0, 1), heading), np.asarray(lever_position, dtype=float))
     return link_poses(LEVER, {_LEVER_JOINT: lever_angle}, root)

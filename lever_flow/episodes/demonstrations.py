@@ -19,9 +19,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
-from envs.oracle import OracleController
 from lever_flow.agent.goal_env_batch import GoalEnvBatch
 from lever_flow.agent.her import TRANSITION_KEYS
+from lever_flow.envs.oracle import OracleController
 
 EPISODES_PREFIX = "episodes."  # + the TensorDict key, dotted: an array [episodes, horizon, ...]
 SUMMARY_ARRAYS = ("seeds", "starts", "final_errors", "successes")  # one entry per episode

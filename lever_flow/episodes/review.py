@@ -14,17 +14,20 @@ import tempfile
 from pathlib import Path
 
 import mlflow
+import pandas as pd
+from mlflow.data.pandas_dataset import PandasDataset
 
-from envs.task import ACTION_NAMES, STATE_NAMES
-from lever_flow.episode_plots import error_plot, trajectory_plot
-from lever_flow.episodes import GOAL_ANGLE, LEVER_ANGLE, EpisodeRecord, summary
-from lever_flow.recording import RERUN_APP_ID as RERUN_APP_ID  # re-exported: stages read them here
-from lever_flow.recording import STEP_TIMELINE as STEP_TIMELINE
-from lever_flow.recording import record_episode
+from lever_flow.envs.task import ACTION_NAMES, STATE_NAMES
+from lever_flow.episodes.plots import error_plot, trajectory_plot
+from lever_flow.episodes.record import GOAL_ANGLE, LEVER_ANGLE, LEVER_BASE, EpisodeRecord, summary
+from lever_flow.episodes.recording import RERUN_APP_ID as RERUN_APP_ID  # re-exported: stages read them here
+from lever_flow.episodes.recording import STEP_TIMELINE as STEP_TIMELINE
+from lever_flow.episodes.recording import record_episode
 
 # a folder of reviewed episodes (where a stage logs it: lever_flow.workflow.artefacts) holds this index and
 # a recording per episode under RECORDINGS_DIR
 EPISODES_INDEX = "episodes.json"
+RESULTS_TABLE = "results.json"  # the initial conditions and how each episode ended, as an MLflow table
 RECORDINGS_DIR = "recordings"
 
 
@@ -57,6 +60,24 @@ def initial_conditions_table(records: list[EpisodeRecord]) -> list[dict]:
         }
         for i, r in enumerate(records)
     ]
+
+
+def episodes_dataset(records: list[EpisodeRecord], name: str) -> PandasDataset:
+    """Which episodes ``records`` are, as an MLflow dataset named ``name``: per episode the seed that drew
+    it (if one did), how it started, the lever base and the start and goal angles."""
+    rows = [
+        {
+            "episode": i,
+            "seed": r.options.get("seed", -1),  # -1: the initial conditions were given, not drawn
+            "start": r.options.get("start", ""),
+            "lever_x": float(r.states[0, LEVER_BASE][0]),
+            "lever_y": float(r.states[0, LEVER_BASE][1]),
+            "lever_angle": float(r.states[0, LEVER_ANGLE]),
+            "goal": float(r.states[0, GOAL_ANGLE]),
+        }
+        for i, r in enumerate(records)
+    ]
+    return mlflow.data.from_pandas(pd.DataFrame(rows), name=name)
 
 
 def log_episodes(records: list[EpisodeRecord], artifact_dir: str) -> dict[str, float]:
@@ -92,6 +113,10 @@ def log_episodes(records: list[EpisodeRecord], artifact_dir: str) -> dict[str, f
         error_plot(records, out / "errors.png")
         trajectory_plot(records, out / "trajectory.png")
         mlflow.log_artifacts(workdir, artifact_path=artifact_dir)
+    # the paper's table again, as a table the MLflow UI shows (its artefact view compares runs' tables)
+    mlflow.log_table(
+        {key: [row[key] for row in table] for key in table[0]}, f"{artifact_dir}/{RESULTS_TABLE}"
+    )
     return metrics
 
 

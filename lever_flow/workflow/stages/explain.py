@@ -12,14 +12,13 @@ from pathlib import Path
 import mlflow
 import numpy as np
 
-from lever_flow import explain, explain_plots, tracking
-from lever_flow.agent.checkpoint import load_policy
-from lever_flow.agent.networks import StatePolicy
-from lever_flow.episodes import plain_json
-from lever_flow.explain_rerun import save_recording
-from lever_flow.review import load_episodes, recording_id
+from lever_flow import tracking
+from lever_flow.episodes.record import plain_json
+from lever_flow.episodes.review import load_episodes, recording_id
+from lever_flow.explain import attributions as explain
+from lever_flow.explain import plots as explain_plots
+from lever_flow.explain.recording import save_recording
 from lever_flow.workflow.artefacts import (
-    CHECKPOINT,
     DEPLOY_EPISODES_DIR,
     EXPLAIN_CHECKS,
     EXPLAIN_DIR,
@@ -30,7 +29,7 @@ from lever_flow.workflow.artefacts import (
 from lever_flow.workflow.errors import WorkflowError
 from lever_flow.workflow.kinds import Upstream, needed_upstream
 from lever_flow.workflow.schema import ExplainParams
-from lever_flow.workflow.train_stage import checkpoint_of
+from lever_flow.workflow.stages.train import logged_policy
 
 
 def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[str, float]:
@@ -42,7 +41,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
     if train_run is None:
         raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
     with tempfile.TemporaryDirectory() as workdir:
-        policy = explain.explainable(_load_policy(train_run, workdir))
+        policy = explain.explainable(logged_policy(train_run, workdir))
         background = np.concatenate([records[i].states[:-1] for i in background_episodes])
         states = records[params.explained_episode].states[:-1]  # the states the policy acted on
         with explain.torch_threads(params.torch_threads):
@@ -108,16 +107,6 @@ def _check_episodes(params: ExplainParams, run_id: str, count: int) -> list[int]
                 f"background_episodes {index}: deploy run {run_id} has episodes 0-{count - 1}"
             )
     return list(params.background_episodes)
-
-
-def _load_policy(train_run: str, workdir: str) -> StatePolicy:
-    try:
-        path = mlflow.artifacts.download_artifacts(
-            run_id=train_run, artifact_path=CHECKPOINT, dst_path=workdir
-        )
-    except mlflow.exceptions.MlflowException:
-        raise WorkflowError(f"train run {train_run} (the deployed policy) has no {CHECKPOINT}") from None
-    return checkpoint_of(train_run, load_policy, path)
 
 
 def _write_outputs(

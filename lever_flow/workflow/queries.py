@@ -1,11 +1,15 @@
-"""Which Rerun recording ``lever-flow view`` opens: a workflow or stage run, a stage, an episode."""
+"""What a store holds, as ``lever-flow runs`` and ``view`` ask it: the recent workflow runs with their
+stages' headline metrics, and which Rerun recordings show a workflow or stage run, a stage, an episode."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 import mlflow
 
-from lever_flow import tracking
-from lever_flow.review import RECORDINGS_DIR, recording_file
+from lever_flow import owners, tracking
+from lever_flow.episodes.review import RECORDINGS_DIR, recording_file
 from lever_flow.workflow.artefacts import (
     DEPLOY_EPISODES_DIR,
     EXPLAIN_CHECKS,
@@ -13,9 +17,72 @@ from lever_flow.workflow.artefacts import (
     EXPLAIN_RECORDING,
     TEST_EPISODES_DIR,
 )
-from lever_flow.workflow.engine import finished_stages
+from lever_flow.workflow.engine import finished_stages, stage_results
 
 EPISODE_DIRS = (DEPLOY_EPISODES_DIR, TEST_EPISODES_DIR)  # a stage's reviewed episodes, deploy's first
+
+
+@dataclass(frozen=True)
+class StageSummary:
+    name: str
+    state: str  # the run's status, or CACHED when it reuses another run's results
+    headline: dict[str, float]  # of tracking.HEADLINE_METRICS, those the run has
+
+
+@dataclass(frozen=True)
+class WorkflowRunSummary:
+    run_id: str
+    workflow: str
+    status: str
+    start_time_ms: int
+    tags: dict[str, str]
+    stages: list[StageSummary]
+
+    @property
+    def error(self) -> str | None:
+        return self.tags.get(tracking.ERROR_TAG)
+
+    @property
+    def sweep(self) -> str | None:
+        """ "sweep <id>: <grid point> seed <n>" for a run of a sweep."""
+        t = self.tags
+        if tracking.SWEEP_RUN_TAG not in t:
+            return None
+        return f"sweep {t[tracking.SWEEP_RUN_TAG][:8]}: {t[tracking.VARIANT_TAG]} seed {t[tracking.SEED_TAG]}"
+
+
+def recent_workflow_runs(limit: int) -> list[WorkflowRunSummary]:
+    """The ``limit`` most recent workflow runs of every experiment, newest first, with their stages; runs
+    whose process was killed (kill -9) are marked KILLED first, so that none is shown RUNNING."""
+    experiments = [e.experiment_id for e in mlflow.search_experiments()]
+    if not experiments:
+        return []
+    owners.end_orphans(experiments)
+    parents = mlflow.search_runs(
+        experiments,
+        filter_string=f"tags.`{tracking.tag('workflow')}` != ''",
+        order_by=["attributes.start_time DESC"],
+        max_results=limit,
+        output_format="list",
+    )
+    return [
+        WorkflowRunSummary(
+            run_id=parent.info.run_id,
+            workflow=parent.data.tags[tracking.tag("workflow")],
+            status=parent.info.status,
+            start_time_ms=parent.info.start_time,
+            tags=dict(parent.data.tags),
+            stages=[
+                StageSummary(
+                    name=child.data.tags.get(tracking.tag("stage"), child.info.run_name),
+                    state="CACHED" if tracking.tag("cached_from") in child.data.tags else child.info.status,
+                    headline={k: metrics[k] for k in tracking.HEADLINE_METRICS if k in metrics},
+                )
+                for child, metrics in stage_results(parent.info.run_id)
+            ],
+        )
+        for parent in parents
+    ]
 
 
 class RecordingNotFound(LookupError):
@@ -89,3 +156,13 @@ def find_recordings(run_id: str, stage: str | None = None, episode: int = 0) -> 
         name, stage_run = candidates[0]
         raise RecordingNotFound(f"stage {name!r} (run {stage_run}) has no Rerun recordings")
     raise RecordingNotFound(f"workflow run {run_id!r} has no stage with Rerun recordings")
+
+
+def download_recordings(recordings: list[tuple[str, str]], cache: Path) -> list[str]:
+    """Local paths of ``find_recordings``' (run id, artefact path) pairs, downloaded under ``cache``."""
+    return [
+        mlflow.artifacts.download_artifacts(
+            run_id=run, artifact_path=path, dst_path=str(cache / run / Path(path).parent)
+        )
+        for run, path in recordings
+    ]

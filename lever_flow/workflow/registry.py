@@ -1,0 +1,93 @@
+"""The MLflow Model Registry of policies: each train stage's policy becomes a new version of one registered
+model, and a deploy says which version it ran (aliases ``deployed`` and ``champion``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mlflow
+
+from lever_flow import tracking
+from lever_flow.agent.checkpoint import CheckpointError, load_policy
+from lever_flow.agent.networks import StatePolicy
+from lever_flow.workflow import artefacts
+from lever_flow.workflow.errors import WorkflowError
+
+DEPLOYED = "deployed"  # the alias of the version last deployed...
+CHAMPION = "champion"  # ...and of the version last deployed that solved every episode
+# on a train run, the version its policy became; on a deploy run, the version it ran: "<model>/<version>"
+VERSION_TAG = tracking.tag("policy_version")
+DEPLOY_RUN_TAG = "deploy_run"  # on a version: the run of its last deploy
+
+
+def register_policy(model_uri: str, name: str, tags: dict[str, str]) -> str:
+    """Register the logged policy model ``model_uri`` as a new version of ``name``, with ``tags``, and tag
+    the active run with it; the version's number."""
+    version = mlflow.register_model(model_uri, name, tags=tags).version
+    mlflow.set_tag(VERSION_TAG, f"{name}/{version}")
+    return str(version)
+
+
+def record_deployment(train_run_id: str, solved_every_episode: bool) -> str | None:
+    """Say on the active (deploy) run which version of the train run's policy it ran, link that version
+    back to it, and move the ``deployed`` alias to it (and ``champion``, if it solved every episode).
+    None for a train run logged before policies were registered."""
+    registered = mlflow.get_run(train_run_id).data.tags.get(VERSION_TAG)
+    if registered is None:
+        return None
+    name, version = registered.rsplit("/", 1)
+    client = mlflow.MlflowClient()
+    client.set_model_version_tag(name, version, DEPLOY_RUN_TAG, mlflow.active_run().info.run_id)
+    client.set_registered_model_alias(name, DEPLOYED, version)
+    if solved_every_episode:
+        client.set_registered_model_alias(name, CHAMPION, version)
+    mlflow.set_tag(VERSION_TAG, registered)
+    return registered
+
+
+def source_run(model_uri: str) -> str:
+    """The train run that logged the policy model ``model_uri``: ``models:/NAME@ALIAS``,
+    ``models:/NAME/VERSION``, ``models:/MODEL_ID`` or ``runs:/RUN_ID/policy``. One line if the registry
+    cannot be reached or knows no such model."""
+    client = mlflow.MlflowClient()
+    try:
+        if model_uri.startswith("runs:/"):
+            return client.get_run(model_uri.removeprefix("runs:/").split("/")[0]).info.run_id
+        if not model_uri.startswith("models:/"):
+            raise WorkflowError(
+                f"{model_uri}: expected models:/NAME@ALIAS, models:/NAME/VERSION or runs:/RUN/policy"
+            )
+        named = model_uri.removeprefix("models:/")
+        if named.startswith("m-"):  # a logged model's id
+            return client.get_logged_model(named.split("/")[0]).source_run_id
+        if "@" in named:
+            name, alias = named.split("@", 1)
+            return client.get_model_version_by_alias(name, alias).run_id
+        name, _, version = named.partition("/")
+        return client.get_model_version(name, version).run_id
+    except mlflow.exceptions.MlflowException as error:
+        raise WorkflowError(f"{model_uri}: {str(error).strip().splitlines()[0]}") from None
+
+
+def policy_file(model_uri: str, workdir: str) -> Path | None:
+    """The policy file the model ``model_uri`` carries, downloaded into ``workdir``; None for a model
+    logged before lever-flow kept it. ``MlflowException`` if there is no such model."""
+    model = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=workdir))
+    path = model / artefacts.POLICY_IN_MODEL
+    return path if path.is_file() else None
+
+
+def load_registered_policy(model_uri: str, workdir: str) -> StatePolicy:
+    """The policy of the model ``model_uri`` (as ``source_run`` takes it), from the policy file it carries."""
+    try:
+        path = policy_file(model_uri, workdir)
+    except mlflow.exceptions.MlflowException as error:
+        raise WorkflowError(f"{model_uri}: {str(error).strip().splitlines()[0]}") from None
+    if path is None:
+        raise WorkflowError(
+            f"{model_uri}: no {artefacts.POLICY_IN_MODEL} (a model logged before lever-flow kept it)"
+        )
+    try:
+        return load_policy(path)
+    except CheckpointError as error:  # damaged, or planted in a shared store
+        raise WorkflowError(f"{model_uri}: {error}") from None
