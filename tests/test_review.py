@@ -11,16 +11,20 @@ import matplotlib.image
 import mlflow
 import numpy as np
 import pytest
+import rerun.chunk
 import torch
 from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
 from lever_flow.envs.oracle import OracleController
-from lever_flow.envs.params import ARM, END_EFFECTOR_LINK, LEVER
+from lever_flow.envs.params import ARM, END_EFFECTOR_LINK, LEVER, LEVER_LENGTH
 from lever_flow.envs.task import PAPER_TEST_EPISODES, handle_position
+from lever_flow.envs.urdf import ARM_URDF, LEVER_URDF
+from rerun.urdf import UrdfTree
+from scipy.spatial.transform import Rotation
 
 from lever_flow.episodes.plots import gripper_changes
 from lever_flow.episodes.record import run_episode
+from lever_flow.episodes.recording import ARM_FRAMES, LEVER_FRAMES, WORLD_FRAME, record_episode
 from lever_flow.episodes.review import log_episodes, recording_id
-from lever_flow.episodes.scene import arm_poses, lever_poses, shapes
 from lever_flow.workflow.artefacts import TEST_EPISODES_DIR
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -69,7 +73,13 @@ def test_every_episode_has_a_rerun_recording_that_verifies_under_its_run(logged)
     )
     contents = printed.stdout + printed.stderr
     assert recording_id(run_id, TEST_EPISODES_DIR, 2) in contents
-    for entity in ("/world/arm/links", "/world/lever/links/spheres", "/world/goal", "/episode/lever/error"):
+    for entity in (
+        "/world/open_manipulator_x",
+        "/tf/arm/joint2",
+        "/tf/lever/lever_joint",
+        "/world/goal",
+        "/episode/lever/error",
+    ):
         assert entity in contents, entity
     assert "/episode/action/gripper" in contents and "/episode/reward" in contents
 
@@ -97,19 +107,62 @@ def test_the_initial_conditions_table_holds_the_paper_gaps_and_the_results(logge
     assert [e["start_goal_gap"] for e in episodes["episodes"]] == pytest.approx(gaps, abs=1e-3)
 
 
-def test_the_drawn_arm_and_lever_are_where_the_simulator_had_them(records):
+def _recorded_frames(path: Path, step: int) -> dict[str, tuple[str, Rotation, np.ndarray]]:
+    """Every transform of a recording at ``step``, read back from its file: child frame -> (parent, pose)."""
+    frames = {}
+    for chunk in rerun.chunk.RrdReader(path).stream().to_chunks():
+        columns = chunk.to_record_batch().to_pydict()
+        if "Transform3D:child_frame" not in columns:
+            continue
+        rows = range(len(columns["Transform3D:child_frame"]))
+        if not chunk.is_static:
+            rows = [columns["step"].index(step)]
+        for i in rows:
+            rotation = Rotation.identity()
+            if columns.get("Transform3D:quaternion"):
+                rotation = Rotation.from_quat(columns["Transform3D:quaternion"][i][0])
+            elif columns.get("Transform3D:rotation_axis_angle"):
+                axis_angle = columns["Transform3D:rotation_axis_angle"][i][0]
+                rotation = Rotation.from_rotvec(np.array(axis_angle["axis"]) * axis_angle["angle"])
+            translation = np.array(columns.get("Transform3D:translation", [[[0, 0, 0]]] * len(rows))[i][0])
+            frames[columns["Transform3D:child_frame"][i][0]] = (
+                columns["Transform3D:parent_frame"][i][0],
+                rotation,
+                translation,
+            )
+    return frames
+
+
+def _in_world(frames, frame: str, point=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """``point`` of ``frame`` in the world, walking the recorded transforms up to the world frame."""
+    point = np.asarray(point, dtype=float)
+    while frame != WORLD_FRAME:
+        frame, rotation, translation = frames[frame]
+        point = rotation.apply(point) + translation
+    return point
+
+
+def test_the_recording_draws_the_urdf_links_where_the_simulator_had_them(records, tmp_path):
     for record in records[:2]:
+        path = record_episode(record, tmp_path / "episode.rrd", "urdf-check")
+        entities = {chunk.entity_path for chunk in rerun.chunk.RrdReader(path).stream().to_chunks()}
+        for urdf, model in ((ARM_URDF, ARM), (LEVER_URDF, LEVER)):
+            tree = UrdfTree.from_file_path(urdf, "world")
+            for link in (link for link in model.links if link.shapes):
+                drawn = tree.get_visual_geometry_paths(link.name)
+                assert len(drawn) == len(link.shapes) and set(drawn) <= entities, link.name
         lever = record.states[0, 12:15]
         heading = float(record.states[0, 0])
         for t in (0, 50, len(record.states) - 1):
-            state = record.states[t]
-            hand = arm_poses(state)[END_EFFECTOR_LINK][1]
+            frames = _recorded_frames(path, t)
+            hand = _in_world(frames, ARM_FRAMES + END_EFFECTOR_LINK)
             assert np.linalg.norm(hand - record.end_effector[t]) < 1e-3
-            handle = shapes(LEVER, lever_poses(lever, float(state[18]))).sphere_centers
-            assert np.allclose(handle, [handle_position(lever, heading, float(state[18]))], atol=1e-6)
+            handle = _in_world(frames, LEVER_FRAMES + "lever_link", (0, 0, LEVER_LENGTH))
+            expected = handle_position(lever, heading, float(record.states[t, 18]))
+            assert np.allclose(handle, expected, atol=1e-5)
         # the fingers stand apart as far as the recorded finger joints say
-        scene = shapes(ARM, arm_poses(record.states[0]))
-        fingers = np.array(scene.box_centers[-2:])
+        frames = _recorded_frames(path, 0)
+        fingers = [_in_world(frames, ARM_FRAMES + f"gripper_{side}_link") for side in ("left", "right")]
         expected = 2 * ARM.joint("gripper_left_joint").xyz[1] + record.states[0, 4] + record.states[0, 5]
         assert np.linalg.norm(fingers[0] - fingers[1]) == pytest.approx(expected, abs=1e-6)
 
