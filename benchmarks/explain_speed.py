@@ -28,6 +28,7 @@ from lever_flow.agent.agent import Agent
 from lever_flow.agent.config import AgentConfig
 from lever_flow.episodes.record import run_episode
 from lever_flow.explain import attributions as explain
+from lever_flow.threads import torch_threads
 from lever_flow.workflow.schema import ExplainParams
 
 TARGET_DEEP_S = 10.0
@@ -73,10 +74,10 @@ def main() -> None:
     perm_s: list[float] = []
     for _ in range(args.rounds):  # rounds alternate the estimators, so drift in the machine hits all alike
         for threads in args.threads:
-            with explain.torch_threads(threads):
+            with torch_threads(threads):
                 seconds, deep = timed(explain.deep_attributions, model, background, states)
             deep_s[threads].append(seconds)
-        with explain.torch_threads(defaults.torch_threads):
+        with torch_threads(defaults.torch_threads):
             seconds, perm = timed(explain.permutation_attributions, model, background, states, **second)
         perm_s.append(seconds)
     agreement = explain.rank_agreement(deep, perm)

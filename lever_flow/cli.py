@@ -633,9 +633,9 @@ def view(
 @app.command()
 def runs(
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
-    limit: Annotated[int, typer.Option(min=1, help="Most recent workflow runs to list.")] = 10,
+    limit: Annotated[int, typer.Option(min=1, help="Most recent runs to list.")] = 10,
 ) -> None:
-    """List workflow runs with their stages' status and headline metrics."""
+    """List workflow runs with their stages' status and headline metrics, and deploys outside workflows."""
     import datetime
 
     from lever_flow import tracking

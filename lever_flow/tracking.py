@@ -61,13 +61,21 @@ SWEEP_RUN_TAG = tag("sweep_run")  # on each workflow run of a sweep: the sweep r
 VARIANT_TAG = tag("variant")  # ...its grid point, e.g. "finetune.agent.lr_actor=0.0008"
 SEED_TAG = tag("seed")
 VARIANT_KEY_TAG = tag("variant_key")  # hash of its resolved workflow and the code: what a rerun reuses
+# on a train run, the version its policy became; on a deploy run, the version it ran: "<model>/<version>"
+POLICY_VERSION_TAG = tag("policy_version")
+MODEL_URI_TAG = tag("model_uri")  # on a deploy run outside any workflow: the policy model it deployed
+# on each stage run that computes: the torch threads it ran with, and how a waiting one waits (threads.py)
+TORCH_THREADS_TAG = tag("torch_threads")
+WAIT_POLICY_TAG = tag("omp_wait_policy")
 
 
 class TrackingError(Exception):
     """The tracking store cannot be used: nothing answers at its URI."""
 
 
-SYSTEM_METRICS_INTERVAL_S = 5  # s between samples of a stage run's system/* metrics (MLflow's default: 10)
+# s between samples of a stage run's system/* metrics: MLflow's default (10) logs nothing of a stage that
+# ends sooner, as a short deploy does
+SYSTEM_METRICS_INTERVAL_S = 1
 
 
 def configure(tracking_uri: str | None = None, *, existing: bool = False) -> str:

@@ -350,6 +350,8 @@ def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path,
         f"{said}: workflow run {run_id} (stage finetune, marked KILLED); `{resume}` keeps its finished "
         "stages and runs the rest"
     )
+    if stop != signal.SIGINT:  # what stopped the run does not change how it resumes: checked once
+        return
     resumed = run_in(tmp_path, *resume.split()[1:])  # what it says it does
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert resumed.stdout.startswith("pretrain: finished earlier in this workflow run")
@@ -523,19 +525,30 @@ def test_runs_started_at_once_in_a_new_folder_all_finish(tmp_path):
     assert [process.returncode for process in started] == [0] * 4, "\n".join(e[-1500:] for e in errors)
 
 
-def test_a_damaged_upstream_policy_is_one_line_naming_the_run(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory) -> Path:
+    """A folder whose store holds one run of the tiny workflow: pretrain, then deploy on the emulator."""
+    cwd = tmp_path_factory.mktemp("tiny")
+    first = run_in(cwd, "run", tiny(cwd))
+    assert first.returncode == 0, first.stderr[-2000:]
+    return cwd
+
+
+def test_a_damaged_upstream_policy_is_one_line_naming_the_run(tiny_store):
     from mlflow.tracking import MlflowClient
 
     from lever_flow.workflow import artefacts
 
-    first = run_in(tmp_path, "run", tiny(tmp_path))  # pretrain, then deploy on the emulator
-    assert first.returncode == 0, first.stderr[-2000:]
-    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    c = MlflowClient(tracking_uri=f"sqlite:///{tiny_store / 'mlflow.db'}")
     (pretrain,) = c.search_runs(["1"], "tags.`lever_flow.stage` = 'pretrain'")
     (model,) = c.search_logged_models(["1"], filter_string=f"source_run_id = '{pretrain.info.run_id}'")
     stored = Path(model.artifact_location.removeprefix("file://")) / artefacts.POLICY_IN_MODEL
+    policy = stored.read_bytes()
     stored.write_bytes(b"not a checkpoint")  # a damaged disk, or a file planted in a shared store
-    again = run_in(tmp_path, "stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"])
+    try:
+        again = run_in(tiny_store, "stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"])
+    finally:
+        stored.write_bytes(policy)  # the store's other tests deploy it
     said = [line for line in again.stderr.splitlines() if line.startswith(("error", "Traceback"))]
     assert again.returncode == 2 and len(said) == 1, again.stderr[-2000:]
     assert f"the policy of train run {pretrain.info.run_id}: " in said[0], said
@@ -557,22 +570,23 @@ def test_a_killed_commands_scratch_folder_is_removed_by_the_next_command(tmp_pat
     assert not dead.exists() and alive.exists() and not Path(scratch).exists()
 
 
-def test_deploy_runs_a_registered_policy_on_the_emulator_outside_any_workflow(tmp_path):
+def test_deploy_runs_a_registered_policy_on_the_emulator_outside_any_workflow(tiny_store):
     from mlflow.tracking import MlflowClient
 
-    first = run_in(tmp_path, "run", tiny(tmp_path))  # pretrain, then deploy on the emulator
-    assert first.returncode == 0, first.stderr[-2000:]
-    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    cwd = tiny_store
+    c = MlflowClient(tracking_uri=f"sqlite:///{cwd / 'mlflow.db'}")
     runs_before = {r.info.run_id for e in c.search_experiments() for r in c.search_runs([e.experiment_id])}
     deployed_alias = "models:/lever-flow-policy@deployed"  # set by the workflow's deploy
-    bad = run_in(tmp_path, "deploy", deployed_alias, "-S", "deploy.hardware.max_step=-1")
+    bad = run_in(cwd, "deploy", deployed_alias, "-S", "deploy.hardware.max_step=-1")
     assert "lever-flow deploy -S deploy.hardware.max_step=-1: " in one_error_line(bad)
-    unknown = one_error_line(run_in(tmp_path, "deploy", "models:/lever-flow-policy@nope"))
+    unknown = one_error_line(run_in(cwd, "deploy", "models:/lever-flow-policy@nope"))
     assert unknown.startswith("error: models:/lever-flow-policy@nope: ")
     runs_after = {r.info.run_id for e in c.search_experiments() for r in c.search_runs([e.experiment_id])}
     assert runs_after == runs_before  # refused before any run started
 
-    deployed = run_in(tmp_path, "deploy", deployed_alias)
+    # one short episode: the paper's five take a minute
+    one_episode = ("-S", "deploy.task.horizon=5", "-S", "deploy.episodes=[{start: home, lever_angle: 0.5}]")
+    deployed = run_in(cwd, "deploy", deployed_alias, *one_episode)
     assert deployed.returncode == 0, deployed.stderr[-2000:]
     run = c.get_run(deployed.stdout.strip().splitlines()[-1].split()[-1])
     assert run.info.status == "FINISHED" and c.get_experiment(run.info.experiment_id).name == "deploys"
@@ -580,3 +594,8 @@ def test_deploy_runs_a_registered_policy_on_the_emulator_outside_any_workflow(tm
     assert "deploy/success_rate" in run.data.metrics
     assert "episodes/episodes.json" in [a.path for a in c.list_artifacts(run.info.run_id, "episodes")]
     assert c.get_model_version("lever-flow-policy", "1").tags["deploy_run"] == run.info.run_id
+    listed = run_in(cwd, "runs").stdout.splitlines()  # newest first: the deploy, then the workflow run
+    assert listed[0].startswith(
+        f"{run.info.run_id}  deploy models:/lever-flow-policy@deployed (lever-flow-policy/1)  FINISHED  "
+    )
+    assert listed[1].startswith("    deploy       FINISHED  deploy/success_rate ")

@@ -9,13 +9,16 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from lever_flow.envs.kinematics import heading_to
 from lever_flow.envs.lever_env import LeverEnv
 from lever_flow.envs.task import ACTION_NAMES, START_KINDS, STATE_NAMES, handle_position
+
+if TYPE_CHECKING:  # torch only where a policy runs: reading records (`lever-flow runs`, `view`) needs none
+    import torch
 
 LEVER_ANGLE = STATE_NAMES.index("lever_angle")
 # A failed episode that ends within this many thresholds of its goal is a near miss: the policy got the
@@ -128,6 +131,8 @@ def run_episode(
     env: LeverEnv, policy: torch.nn.Module, *, seed: int | None = None, options: dict | None = None
 ) -> EpisodeRecord:
     """Run ``policy`` (20-dim state -> 4-dim action, e.g. ``StatePolicy``) for one whole episode."""
+    import torch
+
     obs, info = env.reset(seed=seed, options=options)
     states, actions, rewards, end_effector, times, lever_errors = [], [], [], [], [], []
     start = time.perf_counter()

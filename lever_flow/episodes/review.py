@@ -18,32 +18,17 @@ import pandas as pd
 from mlflow.data.pandas_dataset import PandasDataset
 
 from lever_flow.envs.task import ACTION_NAMES, STATE_NAMES
+from lever_flow.episodes.files import (
+    EPISODES_INDEX,
+    RECORDINGS_DIR,
+    RESULTS_TABLE,
+    episode_file,
+    recording_file,
+    recording_id,
+)
 from lever_flow.episodes.plots import error_plot, trajectory_plot
 from lever_flow.episodes.record import GOAL_ANGLE, LEVER_ANGLE, LEVER_BASE, EpisodeRecord, summary
-from lever_flow.episodes.recording import RERUN_APP_ID as RERUN_APP_ID  # re-exported: stages read them here
-from lever_flow.episodes.recording import STEP_TIMELINE as STEP_TIMELINE
 from lever_flow.episodes.recording import record_episode
-
-# a folder of reviewed episodes (where a stage logs it: lever_flow.workflow.artefacts) holds this index and
-# a recording per episode under RECORDINGS_DIR
-EPISODES_INDEX = "episodes.json"
-RESULTS_TABLE = "results.json"  # the initial conditions and how each episode ended, as an MLflow table
-RECORDINGS_DIR = "recordings"
-
-
-def episode_file(index: int) -> str:
-    return f"episode_{index}.npz"
-
-
-def recording_file(index: int) -> str:
-    """An episode's Rerun recording, relative to its episode folder."""
-    return f"{RECORDINGS_DIR}/episode_{index}.rrd"
-
-
-def recording_id(run_id: str, artifact_dir: str, index: int) -> str:
-    """The Rerun recording id of an episode: recordings with the same id (the replay, its explanation)
-    open as one in the viewer."""
-    return f"{run_id}/{artifact_dir}/{index}"
 
 
 def initial_conditions_table(records: list[EpisodeRecord]) -> list[dict]:

@@ -6,8 +6,6 @@ No MLflow here: arrays in, arrays out (the explain stage tracks them, ``explain_
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import get_args
@@ -98,17 +96,6 @@ def explainable(policy: StatePolicy) -> nn.Sequential:
         clipped.bias.fill_(-clip)
     actor_layers = [layer for layer in goal_policy.actor.net]  # state order = the actor's cat order
     return nn.Sequential(shifted, nn.ReLU(), clipped, *actor_layers, nn.Tanh()).eval()
-
-
-@contextmanager
-def torch_threads(count: int) -> Iterator[None]:
-    """Run the block with ``count`` torch threads, then restore the previous number."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(count)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def _outputs(model: nn.Module, states: np.ndarray) -> np.ndarray:

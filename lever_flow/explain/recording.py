@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from lever_flow.episodes.review import RERUN_APP_ID, STEP_TIMELINE
+from lever_flow.episodes.recording import RERUN_APP_ID, STEP_TIMELINE
 from lever_flow.explain.attributions import Attributions
 
 SHAP_ENTITY = "shap"  # /shap/<action>/<feature>

@@ -12,7 +12,7 @@ from pathlib import Path
 import mlflow
 from mlflow.entities import RunStatus
 
-from lever_flow import owners, stopping, tracking
+from lever_flow import owners, stopping, threads, tracking
 from lever_flow.tracking import ERROR_TAG
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError, error_line
@@ -228,7 +228,14 @@ def run_workflow(
                 outcomes[name] = StageOutcome(name, cached, True, mlflow.get_run(cached).data.metrics)
             else:
                 echo(f"{name}: running ({stage.kind}, run {child.info.run_id})")
-                metrics = _stage_runner(stage.kind)(params, upstream)
+                with threads.torch_threads(KINDS[stage.kind].torch_threads(params)) as count:
+                    mlflow.set_tags(
+                        {
+                            tracking.TORCH_THREADS_TAG: str(count),
+                            tracking.WAIT_POLICY_TAG: threads.wait_policy(),
+                        }
+                    )
+                    metrics = _stage_runner(stage.kind)(params, upstream)
                 outcomes[name] = StageOutcome(name, child.info.run_id, False, metrics)
                 echo(f"{name}: done " + " ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
             mlflow.end_run()

@@ -43,8 +43,18 @@ class StageKind:
     # the kinds of upstream stage it can use, at most one stage of each (None: it may need any stages)
     uses: tuple[str, ...] | None = None
     seed_keys: tuple[str, ...] = ()  # params a sweep sets to each run's seed (dotted paths)
-    threads_key: str | None = None  # the param a sweep sets to its --cpus-per-run
+    # the param that says its torch threads: the engine runs it with them, a sweep sets them to --cpus-per-run
+    threads_key: str | None = None
     check: NeedsCheck | None = None
+
+    def torch_threads(self, params: BaseModel) -> int | None:
+        """The torch threads a stage with ``params`` runs with (None: the process's number)."""
+        if self.threads_key is None:
+            return None
+        value = params
+        for key in self.threads_key.split("."):
+            value = getattr(value, key)
+        return value
 
     def load_runner(self) -> StageRunner:
         module, function = self.runner.split(":")
@@ -120,6 +130,7 @@ KINDS: dict[str, StageKind] = {
         f"{artefacts.EXPLAIN_DIR}/{artefacts.SHAP_VALUES}",
         needs="deploy",  # the episodes it explains
         seed_keys=("second_estimator.seed",),
+        threads_key="torch_threads",
         check=_explains_deployed_episodes,
     ),
 }

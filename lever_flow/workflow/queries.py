@@ -9,7 +9,7 @@ from pathlib import Path
 import mlflow
 
 from lever_flow import owners, tracking
-from lever_flow.episodes.review import RECORDINGS_DIR, recording_file
+from lever_flow.episodes.files import RECORDINGS_DIR, recording_file
 from lever_flow.workflow.artefacts import (
     DEPLOY_EPISODES_DIR,
     EXPLAIN_CHECKS,
@@ -32,7 +32,7 @@ class StageSummary:
 @dataclass(frozen=True)
 class WorkflowRunSummary:
     run_id: str
-    workflow: str
+    workflow: str  # the workflow's name; for a deploy outside any workflow, "deploy MODEL_URI"
     status: str
     start_time_ms: int
     tags: dict[str, str]
@@ -52,37 +52,55 @@ class WorkflowRunSummary:
 
 
 def recent_workflow_runs(limit: int) -> list[WorkflowRunSummary]:
-    """The ``limit`` most recent workflow runs of every experiment, newest first, with their stages; runs
-    whose process was killed (kill -9) are marked KILLED first, so that none is shown RUNNING."""
+    """The ``limit`` most recent workflow runs of every experiment, and deploys run outside any workflow
+    (``lever-flow deploy MODEL_URI``), newest first, with their stages; runs whose process was killed
+    (kill -9) are marked KILLED first, so that none is shown RUNNING."""
     experiments = [e.experiment_id for e in mlflow.search_experiments()]
     if not experiments:
         return []
     owners.end_orphans(experiments)
-    parents = mlflow.search_runs(
-        experiments,
-        filter_string=f"tags.`{tracking.tag('workflow')}` != ''",
-        order_by=["attributes.start_time DESC"],
-        max_results=limit,
-        output_format="list",
-    )
-    return [
-        WorkflowRunSummary(
-            run_id=parent.info.run_id,
-            workflow=parent.data.tags[tracking.tag("workflow")],
-            status=parent.info.status,
-            start_time_ms=parent.info.start_time,
-            tags=dict(parent.data.tags),
-            stages=[
-                StageSummary(
-                    name=child.data.tags.get(tracking.tag("stage"), child.info.run_name),
-                    state="CACHED" if tracking.tag("cached_from") in child.data.tags else child.info.status,
-                    headline={k: metrics[k] for k in tracking.HEADLINE_METRICS if k in metrics},
-                )
-                for child, metrics in stage_results(parent.info.run_id)
-            ],
+
+    def newest(tag: str) -> list[mlflow.entities.Run]:
+        return mlflow.search_runs(
+            experiments,
+            filter_string=f"tags.`{tag}` != ''",
+            order_by=["attributes.start_time DESC"],
+            max_results=limit,
+            output_format="list",
         )
-        for parent in parents
+
+    summaries = [
+        _summary(parent, parent.data.tags[tracking.tag("workflow")], stage_results(parent.info.run_id))
+        for parent in newest(tracking.tag("workflow"))
+    ] + [
+        _summary(deploy, _deployed(deploy.data.tags), [(deploy, deploy.data.metrics)])
+        for deploy in newest(tracking.MODEL_URI_TAG)
     ]
+    return sorted(summaries, key=lambda s: s.start_time_ms, reverse=True)[:limit]
+
+
+def _deployed(tags: dict[str, str]) -> str:
+    """What a deploy outside any workflow ran: "deploy MODEL_URI (MODEL/VERSION)"."""
+    version = tags.get(tracking.POLICY_VERSION_TAG)
+    return f"deploy {tags[tracking.MODEL_URI_TAG]}" + (f" ({version})" if version else "")
+
+
+def _summary(run: mlflow.entities.Run, workflow: str, stages: list) -> WorkflowRunSummary:
+    return WorkflowRunSummary(
+        run_id=run.info.run_id,
+        workflow=workflow,
+        status=run.info.status,
+        start_time_ms=run.info.start_time,
+        tags=dict(run.data.tags),
+        stages=[
+            StageSummary(
+                name=stage.data.tags.get(tracking.tag("stage"), stage.info.run_name),
+                state="CACHED" if tracking.tag("cached_from") in stage.data.tags else stage.info.status,
+                headline={k: metrics[k] for k in tracking.HEADLINE_METRICS if k in metrics},
+            )
+            for stage, metrics in stages
+        ],
+    )
 
 
 class RecordingNotFound(LookupError):

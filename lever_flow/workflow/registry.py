@@ -15,8 +15,6 @@ from lever_flow.workflow.errors import WorkflowError
 
 DEPLOYED = "deployed"  # the alias of the version last deployed...
 CHAMPION = "champion"  # ...and of the version last deployed that solved every episode
-# on a train run, the version its policy became; on a deploy run, the version it ran: "<model>/<version>"
-VERSION_TAG = tracking.tag("policy_version")
 DEPLOY_RUN_TAG = "deploy_run"  # on a version: the run of its last deploy
 
 
@@ -24,7 +22,7 @@ def register_policy(model_uri: str, name: str, tags: dict[str, str]) -> str:
     """Register the logged policy model ``model_uri`` as a new version of ``name``, with ``tags``, and tag
     the active run with it; the version's number."""
     version = mlflow.register_model(model_uri, name, tags=tags).version
-    mlflow.set_tag(VERSION_TAG, f"{name}/{version}")
+    mlflow.set_tag(tracking.POLICY_VERSION_TAG, f"{name}/{version}")
     return str(version)
 
 
@@ -32,7 +30,7 @@ def record_deployment(train_run_id: str, solved_every_episode: bool) -> str | No
     """Say on the active (deploy) run which version of the train run's policy it ran, link that version
     back to it, and move the ``deployed`` alias to it (and ``champion``, if it solved every episode).
     None for a train run logged before policies were registered."""
-    registered = mlflow.get_run(train_run_id).data.tags.get(VERSION_TAG)
+    registered = mlflow.get_run(train_run_id).data.tags.get(tracking.POLICY_VERSION_TAG)
     if registered is None:
         return None
     name, version = registered.rsplit("/", 1)
@@ -41,7 +39,7 @@ def record_deployment(train_run_id: str, solved_every_episode: bool) -> str | No
     client.set_registered_model_alias(name, DEPLOYED, version)
     if solved_every_episode:
         client.set_registered_model_alias(name, CHAMPION, version)
-    mlflow.set_tag(VERSION_TAG, registered)
+    mlflow.set_tag(tracking.POLICY_VERSION_TAG, registered)
     return registered
 
 

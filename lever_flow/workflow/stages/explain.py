@@ -44,15 +44,15 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         policy = explain.explainable(logged_policy(train_run, workdir))
         background = np.concatenate([records[i].states[:-1] for i in background_episodes])
         states = records[params.explained_episode].states[:-1]  # the states the policy acted on
-        with explain.torch_threads(params.torch_threads):
-            deep, deep_seconds = _timed(explain.deep_attributions, policy, background, states)
-            second, second_seconds = _timed(
-                explain.permutation_attributions,
-                policy,
-                background,
-                states,
-                **params.second_estimator.model_dump(),  # masker, max_evals, background_samples, seed
-            )
+        # with params.torch_threads (the engine sets them: KINDS["explain"].threads_key)
+        deep, deep_seconds = _timed(explain.deep_attributions, policy, background, states)
+        second, second_seconds = _timed(
+            explain.permutation_attributions,
+            policy,
+            background,
+            states,
+            **params.second_estimator.model_dump(),  # masker, max_evals, background_samples, seed
+        )
         agreement = explain.rank_agreement(deep, second)
         correlation = explain.feature_correlation(background)
         checks = {
