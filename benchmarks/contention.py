@@ -42,7 +42,16 @@ SETTINGS = {
         ("--torch-threads", "2"),
         (("OMP_WAIT_POLICY", "PASSIVE"),),
     ),
-    "default": Setting("lever-flow's default (AgentConfig.torch_threads, nothing set)"),
+    "spin10k2": Setting(
+        "2 torch threads, GOMP_SPINCOUNT=10000 (a waiting thread spins ~10 us, then sleeps)",
+        ("--torch-threads", "2"),
+        (("GOMP_SPINCOUNT", "10000"),),
+    ),
+    "spin1k2": Setting(
+        "2 torch threads, GOMP_SPINCOUNT=1000 (a waiting thread spins ~1 us, then sleeps)",
+        ("--torch-threads", "2"),
+        (("GOMP_SPINCOUNT", "1000"),),
+    ),
 }
 
 
@@ -71,7 +80,7 @@ def run(setting: Setting, epochs: int, busy: bool, save: Path) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--epochs", type=int, default=3)
-    parser.add_argument("--settings", default="threads2,threads1,passive2,default")
+    parser.add_argument("--settings", default=",".join(SETTINGS))
     parser.add_argument("--rounds", type=int, default=1, help="each setting's pair of runs, repeated")
     args = parser.parse_args()
     names = args.settings.split(",")

@@ -64,9 +64,7 @@ VARIANT_KEY_TAG = tag("variant_key")  # hash of its resolved workflow and the co
 # on a train run, the version its policy became; on a deploy run, the version it ran: "<model>/<version>"
 POLICY_VERSION_TAG = tag("policy_version")
 MODEL_URI_TAG = tag("model_uri")  # on a deploy run outside any workflow: the policy model it deployed
-# on each stage run that computes: the torch threads it ran with, and how a waiting one waits (threads.py)
-TORCH_THREADS_TAG = tag("torch_threads")
-WAIT_POLICY_TAG = tag("omp_wait_policy")
+TORCH_THREADS_TAG = tag("torch_threads")  # on each stage run that computes: the torch threads it ran with
 
 
 class TrackingError(Exception):

@@ -112,34 +112,13 @@ def test_a_stage_run_records_mlflows_system_metrics(smoke):
         assert metric in deploy.data.metrics
 
 
-def test_every_stage_run_records_the_torch_threads_it_ran_with_and_how_they_wait(smoke):
+def test_every_stage_run_records_the_torch_threads_it_ran_with(smoke):
     cwd, run_id, _ = smoke
     stages = stages_of(cwd, run_id)
     for name, run in stages.items():
-        assert run.data.tags["lever_flow.omp_wait_policy"] == "PASSIVE", name
         assert int(run.data.tags["lever_flow.torch_threads"]) >= 1, name
     for name, param in (("pretrain", "pretrain.agent.torch_threads"), ("explain", "explain.torch_threads")):
         assert stages[name].data.tags["lever_flow.torch_threads"] == stages[name].data.params[param]
-
-
-@pytest.mark.parametrize(
-    ("first", "environment", "said"),
-    [
-        ("lever_flow", {}, "PASSIVE PASSIVE"),  # a waiting thread gives its core away at once
-        ("lever_flow", {"OMP_WAIT_POLICY": "active"}, "active ACTIVE"),  # the user's choice stands
-        ("torch", {}, "- unknown: torch loaded before lever-flow"),  # too late to choose: says so
-    ],
-)
-def test_torchs_waiting_threads_sleep_unless_the_environment_says_otherwise(first, environment, said):
-    code = (
-        f"import {first}, torch, os, lever_flow.threads as t; "
-        "print(os.environ.get('OMP_WAIT_POLICY', '-'), t.wait_policy())"
-    )
-    clean = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    out = subprocess.run(
-        [str(BIN / "python"), "-c", code], env={**clean, **environment}, capture_output=True, text=True
-    )
-    assert out.stdout.strip() == said, out.stderr
 
 
 def test_the_episodes_that_scored_a_run_are_mlflow_datasets_and_their_results_a_table(smoke):

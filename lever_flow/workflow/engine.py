@@ -229,12 +229,7 @@ def run_workflow(
             else:
                 echo(f"{name}: running ({stage.kind}, run {child.info.run_id})")
                 with threads.torch_threads(KINDS[stage.kind].torch_threads(params)) as count:
-                    mlflow.set_tags(
-                        {
-                            tracking.TORCH_THREADS_TAG: str(count),
-                            tracking.WAIT_POLICY_TAG: threads.wait_policy(),
-                        }
-                    )
+                    mlflow.set_tag(tracking.TORCH_THREADS_TAG, str(count))
                     metrics = _stage_runner(stage.kind)(params, upstream)
                 outcomes[name] = StageOutcome(name, child.info.run_id, False, metrics)
                 echo(f"{name}: done " + " ".join(f"{k}={v:.3f}" for k, v in metrics.items()))

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from mlflow.entities import RunStatus
 
-from lever_flow import owners, stopping, threads, tracking
+from lever_flow import owners, stopping, tracking
 from lever_flow.agent.networks import StatePolicy
 from lever_flow.envs.emulator.process import EmulatorProcess
 from lever_flow.envs.hardware.errors import HardwareError
@@ -97,7 +97,6 @@ def deploy_model(model_uri: str, params: DeployParams) -> tuple[str, dict[str, f
         tracking.tag("kind"): "deploy",
         tracking.MODEL_URI_TAG: model_uri,
         tracking.TORCH_THREADS_TAG: str(torch.get_num_threads()),
-        tracking.WAIT_POLICY_TAG: threads.wait_policy(),
     }
     run = mlflow.start_run(experiment_id=experiment, run_name="deploy", tags=tags)
     try:
