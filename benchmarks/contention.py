@@ -1,6 +1,6 @@
 """Training beside another busy process: each thread setting alone and beside one busy core.
 
-    python benchmarks/contention.py [--epochs 3] [--settings threads2,threads1,passive2] [--rounds 1]
+    python benchmarks/contention.py [--epochs 3] [--settings fair2,threads2,threads1,...] [--rounds 1]
 
 A run is ``benchmarks/train_pybullet.py --seeds 1 --epochs N --eval-episodes 10`` in a process of its own,
 with one thread setting, once on an idle machine and once beside ``python -c "while True: pass"`` (what a
@@ -33,23 +33,20 @@ class Setting:
 
 
 SETTINGS = {
-    "threads2": Setting(
-        "2 torch threads (OpenMP's default wait: spin, then sleep)", ("--torch-threads", "2")
-    ),
-    "threads1": Setting("1 torch thread", ("--torch-threads", "1")),
-    "passive2": Setting(
-        "2 torch threads, OMP_WAIT_POLICY=PASSIVE (a waiting thread sleeps at once)",
+    "fair2": Setting(
+        "lever-flow's default: up to 2 torch threads, one fewer per core other processes keep busy",
         ("--torch-threads", "2"),
+    ),
+    "threads2": Setting("2 torch threads, fixed", ("--torch-threads", "2", "--fixed-threads")),
+    "threads1": Setting("1 torch thread, fixed", ("--torch-threads", "1", "--fixed-threads")),
+    "passive2": Setting(
+        "2 torch threads, fixed, OMP_WAIT_POLICY=PASSIVE (a waiting thread sleeps at once)",
+        ("--torch-threads", "2", "--fixed-threads"),
         (("OMP_WAIT_POLICY", "PASSIVE"),),
     ),
-    "spin10k2": Setting(
-        "2 torch threads, GOMP_SPINCOUNT=10000 (a waiting thread spins ~10 us, then sleeps)",
-        ("--torch-threads", "2"),
-        (("GOMP_SPINCOUNT", "10000"),),
-    ),
     "spin1k2": Setting(
-        "2 torch threads, GOMP_SPINCOUNT=1000 (a waiting thread spins ~1 us, then sleeps)",
-        ("--torch-threads", "2"),
+        "2 torch threads, fixed, GOMP_SPINCOUNT=1000 (a waiting thread spins briefly, then sleeps)",
+        ("--torch-threads", "2", "--fixed-threads"),
         (("GOMP_SPINCOUNT", "1000"),),
     ),
 }

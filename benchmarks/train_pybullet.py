@@ -213,6 +213,11 @@ def main() -> None:
     parser.add_argument("--collector", choices=COLLECTOR_BACKENDS, default=CollectorConfig.backend)
     parser.add_argument("--workers", type=int, default=CollectorConfig.workers, help="collector workers")
     parser.add_argument("--torch-threads", type=positive, default=AgentConfig.torch_threads)
+    parser.add_argument(
+        "--fixed-threads",
+        action="store_true",
+        help="always --torch-threads (default: fewer while other processes use the cores)",
+    )
     parser.add_argument("--held-out-every", type=int, default=0, help="epochs (0: only after the last)")
     parser.add_argument(
         "--save",
@@ -229,7 +234,11 @@ def main() -> None:
     runs = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         config = AgentConfig(
-            seed=seed, epochs=args.epochs, algorithm=args.algorithm, torch_threads=args.torch_threads
+            seed=seed,
+            epochs=args.epochs,
+            algorithm=args.algorithm,
+            torch_threads=args.torch_threads,
+            adapt_threads=not args.fixed_threads,
         )
         task = TaskConfig()
         make_env = functools.partial(LeverPyBulletEnv, task)

@@ -201,6 +201,19 @@ def test_learns_the_tiny_goal_env_within_seconds(algorithm):
     assert result.history[0].success_rate < 0.5  # it was learnt, not given
 
 
+def test_a_seeded_training_learns_the_same_weights_with_one_torch_thread_or_two():
+    # the paper's networks and batch, the sizes at which torch splits its kernels across threads: so the
+    # training may take fewer threads while the cores are shared (lever_flow/threads.py) and still repeat
+    config = dataclasses.replace(
+        TINY, hidden_sizes=(256, 256, 256), batch_size=256, epochs=1, adapt_threads=False
+    )
+    trained = []
+    for threads in (1, 2):
+        agent = train(PointGoalEnv, dataclasses.replace(config, torch_threads=threads), progress=False).agent
+        trained.append([p.detach().clone() for p in [*agent.actor.parameters(), *agent.critic.parameters()]])
+    assert all(torch.equal(one, two) for one, two in zip(*trained))
+
+
 def test_evaluation_side_by_side_scores_each_seed_as_alone():
     def along_x_only(observation, goal):  # reaches the goals level with the start, misses the others
         x = ((goal - observation)[..., :1] / PointGoalEnv.step_size).clamp(-1, 1)

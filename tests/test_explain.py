@@ -20,8 +20,10 @@ from lever_flow import tracking
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig
+from lever_flow.episodes.files import recording_id
 from lever_flow.episodes.record import run_episode
-from lever_flow.episodes.review import RERUN_APP_ID, log_episodes, recording_id
+from lever_flow.episodes.recording import RERUN_APP_ID
+from lever_flow.episodes.review import log_episodes
 from lever_flow.explain import attributions as explain
 from lever_flow.explain.recording import entity_path
 from lever_flow.workflow import artefacts, engine, kinds

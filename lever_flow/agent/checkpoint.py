@@ -219,7 +219,7 @@ def fine_tune_agent(path: str | Path, config: AgentConfig) -> Agent:
 
 
 # Settings a run may change between its checkpoints: how long it trains and on how many threads.
-RESUMABLE_CHANGES = ("epochs", "torch_threads")
+RESUMABLE_CHANGES = ("epochs", "torch_threads", "adapt_threads")
 
 
 def check_resumable(trained: AgentConfig, config: AgentConfig) -> None:

@@ -91,7 +91,8 @@ class AgentConfig:
     td3_noise_clip: float = 0.5  # ...clipped to this
     td3_actor_delay: StrictInt = 2  # td3: one actor update per this many critic updates
     seed: StrictInt = 0
-    torch_threads: StrictInt = 2
+    torch_threads: StrictInt = 2  # at most; with adapt_threads, fewer while other processes use the cores
+    adapt_threads: bool = True  # lever_flow/threads.py: the same learning, a fair share of a shared CPU
 
     def __post_init__(self):
         if isinstance(self.demonstrations, dict):  # as ``asdict`` writes it (checkpoints) or a script's YAML

@@ -25,6 +25,7 @@ from lever_flow.agent.config import AgentConfig, CollectorConfig
 from lever_flow.agent.exploration import ExploringPolicy
 from lever_flow.agent.her import relabel
 from lever_flow.agent.networks import GoalPolicy
+from lever_flow.threads import FairThreads
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)
 
@@ -61,6 +62,7 @@ class EpochMetrics:
     # with demonstrations: the Q-filtered cloning loss, and the share of demonstration rows the filter passed
     bc_loss: float | None = None
     bc_filter_rate: float | None = None
+    torch_threads: float = 1.0  # the updates' torch threads, mean over the epoch's cycles (threads.py)
 
 
 @dataclass
@@ -178,6 +180,7 @@ def train(
         if agent.epoch >= config.epochs:  # trained to its end already
             return TrainResult(agent)
     torch.set_num_threads(config.torch_threads)
+    fair = FairThreads(config.torch_threads) if config.adapt_threads else None
     test_envs = [make_env() for _ in range(config.test_episodes)]
     test_env = test_envs[0]  # also tells the agent the env's sizes and reward
     fresh = agent is None or agent.updates == 0
@@ -219,7 +222,7 @@ def train(
     try:
         for _ in range(epochs):
             epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
-            losses = []
+            losses, threads_used = [], []
             for _ in range(config.cycles_per_epoch):
                 # 1. collect whole episodes with exploration; each cycle is seeded by the episode count (a
                 # prefetching collector, whose worker runs a cycle ahead, was seeded once)
@@ -236,6 +239,8 @@ def train(
                 # 3. gradient updates on relabelled batches, then the targets follow; neither replay nor
                 # normaliser changes during the updates, so the cycle's batches are drawn and normalised
                 # at once
+                if fair is not None:
+                    threads_used.append(fair.adjust())
                 t = time.perf_counter()
                 drawn = agent.sample(config.updates_per_cycle, config.batch_size)
                 for batch in drawn.unbind(0):
@@ -275,6 +280,7 @@ def train(
                 seconds=time.perf_counter() - epoch_start,
                 bc_loss=mean_of(losses, "bc_loss"),
                 bc_filter_rate=mean_of(losses, "bc_filter_rate"),
+                torch_threads=float(np.mean(threads_used or [torch.get_num_threads()])),
             )
             result.history.append(metrics)
             last_success, collect_total = success, collect_total + collect_time
