@@ -98,6 +98,8 @@ def main() -> None:
                         "torch_threads": alone["torch_threads"],
                         "alone_s": alone["wall_s"],
                         "beside_busy_s": beside["wall_s"],
+                        "threads_used_alone": alone["torch_threads_used"],
+                        "threads_used_beside": beside["torch_threads_used"],
                         "slowdown": round(beside["wall_s"] / alone["wall_s"], 2),
                         "bare_update_ms": alone["bare_update_ms"],
                     }
@@ -106,13 +108,14 @@ def main() -> None:
 
     fastest = min(r["alone_s"] for r in rows)
     print(
-        f"{'setting':<10} {'threads':>7} {'alone s':>8} {'beside busy s':>13} {'slowdown':>8} "
-        f"{'alone vs best':>13}"
+        f"{'setting':<10} {'round':>5} {'threads':>7} {'used alone':>10} {'used beside':>11} {'alone s':>8} "
+        f"{'beside busy s':>13} {'slowdown':>8} {'alone vs best':>13}"
     )
     for r in rows:
         r["alone_over_fastest"] = round(r["alone_s"] / fastest, 3)
         print(
-            f"{r['setting']:<10} {r['torch_threads']:>7} {r['alone_s']:>8.1f} {r['beside_busy_s']:>13.1f} "
+            f"{r['setting']:<10} {r['round']:>5} {r['torch_threads']:>7} {r['threads_used_alone']:>10.2f} "
+            f"{r['threads_used_beside']:>11.2f} {r['alone_s']:>8.1f} {r['beside_busy_s']:>13.1f} "
             f"{r['slowdown']:>7.2f}x {r['alone_over_fastest']:>12.2f}x"
         )
     for r in rows:

@@ -277,6 +277,8 @@ def main() -> None:
                 "held_out_near_miss": held_out["near_miss_rate"],
                 "held_out_final_error_median": round(held_out["final_error_median"], 4),
                 "wall_s": round(wall, 1),
+                # the updates' torch threads, mean over cycles (fewer while others use the cores)
+                "torch_threads_used": round(float(np.mean([m.torch_threads for m in result.history])), 2),
                 "floor_s": round(floor_s, 1),
                 "wall_over_floor": round(wall / floor_s, 3),
                 "bare_update_ms": round(float(np.median(floor.update_s)) * 1000, 2),
