@@ -459,6 +459,7 @@ def ui(
     uri = tracking.configure(tracking_uri)
     if tracking.is_server(uri):  # `mlflow ui` cannot serve a store behind a server
         typer.echo(f"{uri} is an MLflow server, which serves its own UI: open {uri} in a browser")
+        _echo_runs_links(uri)
         return
     with socket.socket() as probe:  # taken: one line now, not the server's logs and traceback
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds
@@ -468,6 +469,7 @@ def ui(
             _fail(f"--port {port}: cannot serve on 127.0.0.1:{port} ({error.strerror}); pick another port")
     mlflow = os.path.join(os.path.dirname(sys.executable), "mlflow")
     typer.echo(f"MLflow UI for {uri} on http://127.0.0.1:{port}")
+    _echo_runs_links(f"http://127.0.0.1:{port}")
     # in a process group of its own, which is ended whole however this command ends: the server's workers
     # would otherwise outlive a SIGTERM or SIGHUP
     server = subprocess.Popen(
@@ -482,6 +484,14 @@ def ui(
     finally:
         stop_group(server)
     raise typer.Exit(code)
+
+
+def _echo_runs_links(ui_url: str) -> None:
+    """Where each experiment's runs open in the UI (its plain address opens on MLflow's GenAI pages)."""
+    from lever_flow import tracking
+
+    for name, link in tracking.ui_runs_links(ui_url):
+        typer.echo(f"  {name}: {link}")
 
 
 def stop_group(process: subprocess.Popen, timeout: float = 10.0) -> None:

@@ -166,6 +166,19 @@ EXPERIMENT_KIND = "custom_model_development"
 EXPERIMENT_DESCRIPTION_TAG = "mlflow.note.content"  # what the UI shows as the experiment's description
 
 
+# MLflow 3.18's UI picks its GenAI or model-training pages by a toggle of its own, not by the experiment's
+# kind: a link that says which opens an experiment on its runs, and the toggle is remembered once clicked
+UI_MODEL_TRAINING = "workflowType=machine_learning"
+
+
+def ui_runs_links(ui_url: str) -> list[tuple[str, str]]:
+    """(experiment name, the link to its runs in the MLflow UI at ``ui_url``) of each lever-flow experiment
+    in the current store, those of model training (``EXPERIMENT_KIND``)."""
+    ours = mlflow.search_experiments(filter_string=f"tags.`{EXPERIMENT_KIND_TAG}` = '{EXPERIMENT_KIND}'")
+    base = ui_url.rstrip("/")
+    return [(e.name, f"{base}/#/experiments/{e.experiment_id}/runs?{UI_MODEL_TRAINING}") for e in ours]
+
+
 def experiment_id(name: str, description: str = "") -> str:
     """The experiment of a workflow, created on first use (MLflow's default artefact root: ./mlruns); two
     processes creating it at once both get it. Tagged as model training, with the workflow's

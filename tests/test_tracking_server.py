@@ -7,6 +7,7 @@ The server's backend store is a SQLite file, or ``$LEVER_FLOW_TEST_BACKEND_STORE
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 from pathlib import Path
@@ -119,5 +120,7 @@ def test_ui_on_a_server_points_at_the_servers_own_ui(server, tmp_path):
     url, _ = server
     result = lever_flow(tmp_path, "ui", "--tracking-uri", url, timeout=60)
     assert result.returncode == 0, result.stderr  # not `mlflow ui` on an http store, which cannot serve one
-    said = result.stdout.strip()
+    said, *links = result.stdout.strip().splitlines()
     assert said == f"{url} is an MLflow server, which serves its own UI: open {url} in a browser"
+    runs_page = rf"  \S+: {re.escape(url)}/#/experiments/\d+/runs\?workflowType=machine_learning"
+    assert all(re.fullmatch(runs_page, line) for line in links), links  # on the UI's model-training pages

@@ -112,6 +112,22 @@ def test_a_stage_run_records_mlflows_system_metrics(smoke):
         assert metric in deploy.data.metrics
 
 
+def test_the_ui_links_of_lever_flow_open_each_experiment_on_its_runs_not_on_mlflows_genai_pages(smoke):
+    from lever_flow import tracking
+
+    cwd, run_id, _ = smoke
+    before = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(f"sqlite:///{cwd / 'mlflow.db'}")
+    try:
+        links = tracking.ui_runs_links("http://127.0.0.1:5000/")
+    finally:
+        mlflow.set_tracking_uri(before)
+    experiment = client(cwd).get_run(run_id).info.experiment_id
+    runs_page = f"http://127.0.0.1:5000/#/experiments/{experiment}/runs?workflowType=machine_learning"
+    assert ("smoke", runs_page) in links
+    assert "Default" not in dict(links)  # MLflow's own experiment is not lever-flow's
+
+
 def test_every_stage_run_records_the_torch_threads_it_ran_with(smoke):
     cwd, run_id, _ = smoke
     stages = stages_of(cwd, run_id)
