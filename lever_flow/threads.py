@@ -3,7 +3,7 @@ processes leave free.
 
 A parallel region of torch ends when its last thread ends. Beside another busy process on 2 cores, one of
 two threads is often descheduled, and the other waits for it: a training with two threads ran 3-4x slower
-than alone, while one thread kept its pace but was ~1.4x slower alone (``benchmarks/contention.py``, in
+than alone, while one thread kept its pace but was up to 1.4x slower alone (``benchmarks/contention.py``, in
 docs/benchmarks.md). No fixed setting is both; OpenMP's wait policies and spin counts were measured too.
 So the training loop asks ``FairThreads`` before each cycle's updates, which counts the CPU time that other
 processes used since it last asked. The number of threads does not change what is computed (a seeded
@@ -21,8 +21,8 @@ from typing import NamedTuple
 
 import psutil
 
-# other processes' use of the cores, in cores, that takes one from training: the emulator's ~0.3 core in real
-# time counts (a thread that waits on it costs more than it gains), a shell's blip does not
+# other processes' use of the cores, in cores, that takes one from training: a steady fraction of a core (a
+# real-time emulator) counts, since a thread that waits on it costs more than it gains; a blip does not
 OTHERS_TAKE_A_CORE = 0.25
 
 
