@@ -47,7 +47,10 @@ TIMEOUT_MS = 60_000  # the UI's first page load compiles a large bundle: slow on
 VIEWPORT = {"width": 1600, "height": 1000}
 GENAI_ONBOARDING = "Send your first trace"  # MLflow 3.18's GenAI overview of an experiment
 # the assistant's panel opens by itself on the first visit and covers a third of the page
-CLOSED_ASSISTANT = "localStorage.setItem('mlflow.assistant.panelOpen_v1', 'false')"
+CLOSED_ASSISTANT = (
+    "localStorage.setItem('mlflow.assistant.fab.autoOpenedOnFirstLoad_v1', 'true');"
+    "localStorage.setItem('mlflow.assistant.panelOpen_v1', 'false');"
+)
 
 
 def free_port() -> int:
@@ -186,10 +189,7 @@ def main() -> int:
 
             # 2. the chart view: a chart per headline metric the stage runs logged
             page.goto(f"{links[args.workflow]}&compareRunsMode=CHART")
-            _expand_parents(page, newest)
-            row = page.locator(f'[row-id="{newest.info.run_id}"]').first
-            if _wait(row):
-                row.locator("button").first.click()
+            _expand_parents(page, stages[0])  # the charts draw the runs the table shows
             logged = sorted({k for s in stages for k in s.data.metrics if k in tracking.HEADLINE_METRICS})
             drawn = [k for k in logged if _wait(_chart(page, k), 20_000)]
             check(drawn == logged, f"the chart view draws the headline metrics ({len(drawn)} of {logged})")
@@ -213,6 +213,8 @@ def main() -> int:
                 compared = [s for run in runs for s in stage_runs(experiment_id, run)]
                 trains = urllib.parse.quote(f"tags.`{tracking.tag('kind')}` = 'train'")
                 page.goto(f"{links[args.workflow]}&compareRunsMode=CHART&searchFilter={trains}")
+                for run in runs:
+                    _expand_parents(page, stage_runs(experiment_id, run)[0])
                 check(
                     _wait(_chart(page, tracking.METRIC_TRAIN_SUCCESS)),
                     f"the train stages of both seeds in one chart of {tracking.METRIC_TRAIN_SUCCESS}",
@@ -242,14 +244,18 @@ def _expand_parents(page, run: mlflow.entities.Run) -> None:
     while "mlflow.parentRunId" in tags:
         parents.insert(0, tags["mlflow.parentRunId"])
         tags = mlflow.get_run(parents[0]).data.tags
-    for parent in parents:
+    for parent, child in zip(parents, [*parents[1:], run.info.run_id]):
         row = page.locator(f'[row-id="{parent}"]').first
-        if _wait(row):
+        if _wait(row) and not _wait(page.locator(f'[row-id="{child}"]').first, 3_000):  # not open yet
             row.locator("button").first.click()
 
 
 def _chart(page, metric: str):
-    """The chart card of ``metric`` on a page of charts."""
+    """The chart card of ``metric`` on a page of charts, found as a user finds it: by the charts' search
+    box (the page draws the cards of its lower sections only once they are scrolled to)."""
+    search = page.get_by_placeholder("Search metric charts").first
+    if _wait(search, 20_000):
+        search.fill(metric)
     return page.locator('[data-testid="experiment-view-compare-runs-card"]').filter(has_text=metric).first
 
 
