@@ -30,10 +30,10 @@ def _quiet():
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
-    with open(os.devnull, "w") as devnull:
-        os.dup2(devnull.fileno(), 1)
-        os.dup2(devnull.fileno(), 2)
-    try:
+    try:  # restored however the block ends, a stop signal between the two redirections included
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            os.dup2(devnull.fileno(), 2)
         yield
     finally:
         ctypes.CDLL(None).fflush(None)  # C's stdio buffers, written while the fds are still /dev/null

@@ -2,7 +2,13 @@
 send SIGTERM, a closed terminal or SSH session SIGHUP. Each raises ``KeyboardInterrupt`` in the main thread,
 so every path that Ctrl-C takes (torque off, runs marked KILLED, the resume line) runs for them too, and the
 command exits with the shell's code for the signal (128 + its number: 130, 143, 129). Its temporary folders
-are removed however it ends."""
+are removed however it ends.
+
+Python raises a signal handler's exception after whatever bytecode is running, and a library stopped halfway
+can wedge the cleanup: SQLAlchemy interrupted inside a write holds the store's lock, so the runs cannot be
+marked KILLED and the command hangs at exit. So a stop that lands inside such a library, or inside a
+``deferred()`` block, is raised as soon as the main thread has left it (checked every 20 ms), and at the
+latest after 10 s. A second Ctrl-C stops at once."""
 
 from __future__ import annotations
 
@@ -11,10 +17,19 @@ import os
 import shutil
 import signal
 import tempfile
+import time
 from pathlib import Path
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _received = signal.SIGINT  # what a KeyboardInterrupt stands for when no handler saw a signal
+# libraries a KeyboardInterrupt must not cut through: the store's database layers (a write cut short keeps the
+# database locked) and pybullet's client (cut short, it is collected half-built and prints a traceback)
+FRAGILE_MODULES = ("sqlalchemy", "sqlite3", "alembic", "pybullet_utils")
+RETRY_S = 0.02  # how often a deferred stop looks again whether the main thread has left the fragile code
+LONGEST_DEFERRAL_S = 10.0  # a stop is raised after this long even inside fragile code: it must stop
+_stopped_at: float | None = None  # when the first stop signal arrived
+_pending = False  # a stop has arrived and waits for the main thread to leave fragile code
+_deferring = 0  # depth of deferred() blocks the main thread is in
 
 
 def stop_like_ctrl_c() -> None:
@@ -26,13 +41,54 @@ def stop_like_ctrl_c() -> None:
 
 
 def _stop(number: int, frame) -> None:
-    global _received
+    global _received, _stopped_at, _pending
+    if _stopped_at is not None:  # a second Ctrl-C: the user insists
+        _raise()
     _received = signal.Signals(number)
+    _stopped_at, _pending = time.monotonic(), True
     # the cleanup the interrupt starts (turning the torque off, ending runs) must not be cut short by a
     # second SIGTERM or SIGHUP, as systemd and terminals send them; a second Ctrl-C still interrupts it
     for other in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(other, signal.SIG_IGN)
+    _raise_when_safe(frame)
+
+
+def _raise_when_safe(frame) -> None:
+    """Raise the stop now, or look again in RETRY_S if the main thread is in fragile code."""
+    if not _pending:  # raised already, by a second Ctrl-C
+        return
+    if (_deferring or _in_fragile_code(frame)) and time.monotonic() - _stopped_at < LONGEST_DEFERRAL_S:
+        signal.signal(signal.SIGALRM, lambda _number, later: _raise_when_safe(later))
+        signal.setitimer(signal.ITIMER_REAL, RETRY_S)
+        return
+    _raise()
+
+
+def _raise() -> None:
+    global _pending
+    _pending = False
+    signal.setitimer(signal.ITIMER_REAL, 0)
     raise KeyboardInterrupt(f"stopped by {_received.name}")
+
+
+def _in_fragile_code(frame) -> bool:
+    while frame is not None:
+        module = frame.f_globals.get("__name__", "")
+        if module.split(".")[0] in FRAGILE_MODULES:
+            return True
+        frame = frame.f_back
+    return False
+
+
+@contextlib.contextmanager
+def deferred():
+    """A block a stop signal must not cut in two: a stop that lands inside is raised once it has ended."""
+    global _deferring
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
 
 
 def exit_code() -> int:

@@ -1,0 +1,122 @@
+"""A stop signal never cuts a store write or a must-finish block in two: it lands as soon as they end."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+STORE_WRITE_STOPPED = """\
+import os, signal, sys, time
+import mlflow, sqlalchemy
+from lever_flow import stopping
+
+stopping.stop_like_ctrl_c()
+mlflow.set_tracking_uri(sys.argv[1])
+run = mlflow.start_run()
+
+@sqlalchemy.event.listens_for(sqlalchemy.engine.Engine, "before_cursor_execute")
+def stop_inside_the_write(conn, cursor, statement, *args):  # the signal lands mid-write, as it can
+    if statement.startswith("INSERT INTO metrics"):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+try:
+    mlflow.log_metric("written", 1.0)
+    print("write finished", flush=True)
+    time.sleep(5)
+    print("not stopped", flush=True)
+except KeyboardInterrupt as stop:
+    mlflow.end_run("KILLED")
+    print(stop, flush=True)
+"""
+
+
+def run_script(script: str, *args: str) -> subprocess.CompletedProcess:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
+    return subprocess.run(
+        [sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120, env=clean
+    )
+
+
+def test_a_stop_signal_inside_a_store_write_lands_after_it_and_the_run_is_marked_killed(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    stopped = run_script(STORE_WRITE_STOPPED, store)
+    assert stopped.stdout.splitlines() == ["write finished", "stopped by SIGTERM"], stopped.stderr[-2000:]
+    (run,) = MlflowClient(store).search_runs(["0"])
+    assert (run.info.status, run.data.metrics) == ("KILLED", {"written": 1.0})
+
+
+DEFERRED_BLOCK = """\
+import os, signal, time
+from lever_flow import stopping
+
+stopping.stop_like_ctrl_c()
+try:
+    with stopping.deferred():
+        os.kill(os.getpid(), signal.SIG{name})
+        time.sleep(0.3)
+        print("block finished", flush=True)
+    time.sleep(5)
+    print("not stopped", flush=True)
+except KeyboardInterrupt as stop:
+    print(stop, flush=True)
+"""
+
+
+def test_a_stop_signal_inside_a_deferred_block_lands_when_the_block_ends():
+    for name in ("INT", "TERM", "HUP"):
+        stopped = run_script(DEFERRED_BLOCK.format(name=name))
+        assert stopped.stdout.splitlines() == ["block finished", f"stopped by SIG{name}"], stopped.stderr
+
+
+def test_a_second_ctrl_c_stops_at_once_even_inside_a_deferred_block():
+    script = textwrap.dedent(
+        """\
+        import os, signal, time
+        from lever_flow import stopping
+
+        stopping.stop_like_ctrl_c()
+        try:
+            with stopping.deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.3)
+                print("block finished", flush=True)
+        except KeyboardInterrupt:
+            print("stopped inside", flush=True)
+        time.sleep(0.3)  # the first stop's retry timer must not fire once the second has stopped it
+        print("no second stop", flush=True)
+        """
+    )
+    stopped = run_script(script)
+    assert stopped.stdout.splitlines() == ["stopped inside", "no second stop"], stopped.stderr
+    assert stopped.returncode == 0
+
+
+SIM_BUILD_STOPPED = """\
+import os, signal, time
+import pybullet
+from lever_flow import stopping
+from lever_flow.envs.pybullet_sim import PyBulletSim
+
+connect = pybullet.connect
+def stop_while_connecting(*args, **kwargs):  # the signal lands while pybullet's client is half-built
+    os.kill(os.getpid(), signal.SIGTERM)
+    return connect(*args, **kwargs)
+pybullet.connect = stop_while_connecting
+
+stopping.stop_like_ctrl_c()
+try:
+    sim = PyBulletSim()
+    print("simulator built", flush=True)
+    time.sleep(5)
+except KeyboardInterrupt as stop:
+    print(stop, flush=True)
+"""
+
+
+def test_a_stop_signal_while_pybullet_connects_lands_once_the_client_is_whole():
+    stopped = run_script(SIM_BUILD_STOPPED)
+    assert stopped.stdout.splitlines() == ["simulator built", "stopped by SIGTERM"], stopped.stderr
+    assert "Traceback" not in stopped.stderr and "Exception ignored" not in stopped.stderr
