@@ -6,9 +6,9 @@ are removed however it ends.
 
 Python raises a signal handler's exception after whatever bytecode is running, and a library stopped halfway
 can wedge the cleanup: SQLAlchemy interrupted inside a write holds the store's lock, so the runs cannot be
-marked KILLED and the command hangs at exit. So a stop that lands inside such a library, or inside a
-``deferred()`` block, is raised as soon as the main thread has left it (checked every 20 ms), and at the
-latest after 10 s. A second Ctrl-C stops at once."""
+marked KILLED and the command hangs at exit. So a stop that lands inside such a library is raised as soon as
+the main thread has left it (checked every 20 ms), and at the latest after 10 s. A second Ctrl-C stops at
+once."""
 
 from __future__ import annotations
 
@@ -29,7 +29,6 @@ RETRY_S = 0.02  # how often a deferred stop looks again whether the main thread 
 LONGEST_DEFERRAL_S = 10.0  # a stop is raised after this long even inside fragile code: it must stop
 _stopped_at: float | None = None  # when the first stop signal arrived
 _pending = False  # a stop has arrived and waits for the main thread to leave fragile code
-_deferring = 0  # depth of deferred() blocks the main thread is in
 
 
 def stop_like_ctrl_c() -> None:
@@ -57,7 +56,7 @@ def _raise_when_safe(frame) -> None:
     """Raise the stop now, or look again in RETRY_S if the main thread is in fragile code."""
     if not _pending:  # raised already, by a second Ctrl-C
         return
-    if (_deferring or _in_fragile_code(frame)) and time.monotonic() - _stopped_at < LONGEST_DEFERRAL_S:
+    if _in_fragile_code(frame) and time.monotonic() - _stopped_at < LONGEST_DEFERRAL_S:
         signal.signal(signal.SIGALRM, lambda _number, later: _raise_when_safe(later))
         signal.setitimer(signal.ITIMER_REAL, RETRY_S)
         return
@@ -78,17 +77,6 @@ def _in_fragile_code(frame) -> bool:
             return True
         frame = frame.f_back
     return False
-
-
-@contextlib.contextmanager
-def deferred():
-    """A block a stop signal must not cut in two: a stop that lands inside is raised once it has ended."""
-    global _deferring
-    _deferring += 1
-    try:
-        yield
-    finally:
-        _deferring -= 1
 
 
 def exit_code() -> int:

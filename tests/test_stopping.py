@@ -1,9 +1,8 @@
-"""A stop signal never cuts a store write or a must-finish block in two: it lands as soon as they end."""
+"""A stop signal never cuts a store write or pybullet's connection in two: it lands as soon as they end."""
 
 import os
 import subprocess
 import sys
-import textwrap
 
 STORE_WRITE_STOPPED = """\
 import os, signal, sys, time
@@ -47,51 +46,13 @@ def test_a_stop_signal_inside_a_store_write_lands_after_it_and_the_run_is_marked
     assert (run.info.status, run.data.metrics) == ("KILLED", {"written": 1.0})
 
 
-DEFERRED_BLOCK = """\
-import os, signal, time
-from lever_flow import stopping
-
-stopping.stop_like_ctrl_c()
-try:
-    with stopping.deferred():
-        os.kill(os.getpid(), signal.SIG{name})
-        time.sleep(0.3)
-        print("block finished", flush=True)
-    time.sleep(5)
-    print("not stopped", flush=True)
-except KeyboardInterrupt as stop:
-    print(stop, flush=True)
-"""
-
-
-def test_a_stop_signal_inside_a_deferred_block_lands_when_the_block_ends():
-    for name in ("INT", "TERM", "HUP"):
-        stopped = run_script(DEFERRED_BLOCK.format(name=name))
-        assert stopped.stdout.splitlines() == ["block finished", f"stopped by SIG{name}"], stopped.stderr
-
-
-def test_a_second_ctrl_c_stops_at_once_even_inside_a_deferred_block():
-    script = textwrap.dedent(
-        """\
-        import os, signal, time
-        from lever_flow import stopping
-
-        stopping.stop_like_ctrl_c()
-        try:
-            with stopping.deferred():
-                os.kill(os.getpid(), signal.SIGINT)
-                os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(0.3)
-                print("block finished", flush=True)
-        except KeyboardInterrupt:
-            print("stopped inside", flush=True)
-        time.sleep(0.3)  # the first stop's retry timer must not fire once the second has stopped it
-        print("no second stop", flush=True)
-        """
+def test_a_second_ctrl_c_stops_at_once_even_inside_a_store_write(tmp_path):
+    twice = STORE_WRITE_STOPPED.replace(
+        "os.kill(os.getpid(), signal.SIGTERM)",
+        "os.kill(os.getpid(), signal.SIGINT); time.sleep(0.1); os.kill(os.getpid(), signal.SIGINT)",
     )
-    stopped = run_script(script)
-    assert stopped.stdout.splitlines() == ["stopped inside", "no second stop"], stopped.stderr
-    assert stopped.returncode == 0
+    stopped = run_script(twice, f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert stopped.stdout.splitlines() == ["stopped by SIGINT"], stopped.stderr[-2000:]
 
 
 SIM_BUILD_STOPPED = """\
