@@ -7,7 +7,7 @@ Each case runs in a folder of its own (its default store, and TMPDIR inside it).
 happened (the last line the command said), its exit code, the runs it left RUNNING in the store, the servos'
 torque after it (from the emulator's log: every servo that went on went off, or '-' where nothing ran on
 the arm), and what it left behind (files in its TMPDIR, partial checkpoints). Target: every row safe,
-0 RUNNING, torque off, nothing left. A final JSON line holds the rows.
+0 RUNNING, torque off, nothing left, no traceback and no hang. A final JSON line holds the rows.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import pickle
+import random
 import resource
 import signal
 import subprocess
@@ -51,6 +52,17 @@ DEPLOY = """\
       task: {horizon: 60}
 """
 QUICK = PRETRAIN.replace("epochs: 30", "epochs: 1")
+FINETUNE = """\
+  finetune:
+    kind: train
+    needs: [pretrain]
+    params:
+      agent: {epochs: 20, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
+      eval_episodes: 2
+      task: {horizon: 10}
+"""
+RANDOM_STOPS = 20  # stops of the stops-anywhere case
+STOP_WINDOW_S = 3.0  # they land uniformly in the stage's first seconds: downloads, simulator, store writes
 
 
 @dataclass
@@ -61,12 +73,13 @@ class Row:
     running: int
     torque: str
     left: str
+    clean: bool = True  # ended on its own, without a traceback
 
     @property
     def safe(self) -> bool:
         # a servo that no longer answers cannot be turned off from here: safe when the line says so
         torque_safe = self.torque in ("-", "off") or self.torque.endswith("told")
-        return self.running == 0 and torque_safe and self.left == "-"
+        return self.running == 0 and torque_safe and self.left == "-" and self.clean
 
 
 class Scratch:
@@ -185,6 +198,48 @@ def stopped_by(root: Path, number: int, stage: str) -> Row:
     process.send_signal(number)
     _, err = process.communicate(timeout=120)
     return row(f"{name} during {stage}", scratch, process.returncode, last_line(err))
+
+
+def stops_anywhere(root: Path) -> Row:
+    """RANDOM_STOPS stops (SIGTERM, Ctrl-C, SIGHUP in turn) at random moments of a fine-tune's first
+    seconds, beside a busy process as in a loaded CI: a stop can land in any library's middle. Each must
+    end the command within a minute, with its exit code, without a traceback, leaving nothing RUNNING."""
+    signals = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    hung, tracebacks, codes, running, left, slowest = 0, 0, set(), 0, [], 0.0
+    try:
+        for attempt in range(RANDOM_STOPS):
+            number = signals[attempt % len(signals)]
+            scratch = Scratch(root, f"stop-{attempt}", QUICK + FINETUNE)
+            process = scratch.start("run", str(scratch.workflow))
+            wait_for(process, "finetune: running")
+            time.sleep(random.uniform(0.0, STOP_WINDOW_S))
+            process.send_signal(number)
+            sent = time.monotonic()
+            try:
+                _, err = process.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                hung += 1
+                process.kill()
+                _, err = process.communicate()
+            slowest = max(slowest, time.monotonic() - sent)
+            tracebacks += "Traceback" in err
+            codes.add(process.returncode)
+            running += scratch.running()
+            left += [] if scratch.left() == "-" else [scratch.left()]
+    finally:
+        busy.kill()
+        busy.wait()
+    said = f"{hung} hung, {tracebacks} tracebacks, exit codes {sorted(codes)}, slowest exit {slowest:.1f} s"
+    return Row(
+        f"{RANDOM_STOPS} stops at random moments",
+        said,
+        max(codes),
+        running,
+        "-",
+        ", ".join(left[:2]) or "-",
+        clean=hung == 0 and tracebacks == 0 and codes <= {128 + n for n in signals},
+    )
 
 
 def killed(root: Path) -> Row:
@@ -315,6 +370,7 @@ CASES = {
     "sigterm-train": lambda root: stopped_by(root, signal.SIGTERM, "pretrain"),
     "sighup-train": lambda root: stopped_by(root, signal.SIGHUP, "pretrain"),
     "sigterm-deploy": lambda root: stopped_by(root, signal.SIGTERM, "deploy"),
+    "stops-anywhere": stops_anywhere,
     "kill-9": killed,
     "planted": planted_checkpoint,
     "at-once": at_once,
