@@ -15,9 +15,10 @@ It starts `mlflow server` over the store on a free loopback port, opens it in he
 4. the two newest finished workflow runs (two seeds, e.g. `lever-flow sweep workflows/paper.yaml --seeds 2`)
    side by side: their train stages' charts, and MLflow's run comparison of all their stage runs.
 
-Each check prints one line, PASS or FAIL. Screenshots go to ``--out``: experiment.png, train-charts.png,
-seeds-charts.png and seeds-compare.png. Exit code 0 when every check passed, 1 when one failed, 2 when the
-store cannot be used. Not part of `make test`: it needs a browser, which a new machine does not have.
+Each check prints one line, PASS or FAIL. Screenshots go to ``--out``, named after the workflow:
+WORKFLOW-experiment.png, -train-charts.png, -seeds-charts.png and -seeds-compare.png. Exit code 0 when
+every check passed, 1 when one failed, 2 when the store cannot be used. Not part of `make test`: it needs a
+browser, which a new machine does not have.
 """
 
 from __future__ import annotations
@@ -185,7 +186,7 @@ def main() -> int:
                 len(shown) == len(stages),
                 f"expanded, it lists its stage runs ({', '.join(s.info.run_name for s in shown) or 'none'})",
             )
-            page.screenshot(path=str(args.out / "experiment.png"))
+            page.screenshot(path=str(args.out / f"{args.workflow}-experiment.png"))
 
             # 2. the chart view: a chart per headline metric the stage runs logged
             page.goto(f"{links[args.workflow]}&compareRunsMode=CHART")
@@ -206,7 +207,7 @@ def main() -> int:
                     f"{train.info.run_name}'s charts draw {tracking.METRIC_TRAIN_SUCCESS} "
                     f"({len(history)} epochs logged)",
                 )
-                page.screenshot(path=str(args.out / "train-charts.png"))
+                page.screenshot(path=str(args.out / f"{args.workflow}-train-charts.png"))
 
             # 4. two seeds side by side
             if check(len(runs) == 2, f"two finished {args.workflow} workflow runs ({len(runs)} found)"):
@@ -219,7 +220,7 @@ def main() -> int:
                     _wait(_chart(page, tracking.METRIC_TRAIN_SUCCESS)),
                     f"the train stages of both seeds in one chart of {tracking.METRIC_TRAIN_SUCCESS}",
                 )
-                page.screenshot(path=str(args.out / "seeds-charts.png"))
+                page.screenshot(path=str(args.out / f"{args.workflow}-seeds-charts.png"))
                 query = urllib.parse.urlencode(
                     {
                         "runs": json.dumps([s.info.run_id for s in compared]),
@@ -232,7 +233,7 @@ def main() -> int:
                     f"MLflow's comparison of their {len(compared)} stage runs shows "
                     f"{tracking.METRIC_EVAL_SUCCESS}",
                 )
-                page.screenshot(path=str(args.out / "seeds-compare.png"), full_page=True)
+                page.screenshot(path=str(args.out / f"{args.workflow}-seeds-compare.png"), full_page=True)
             browser.close()
     print(f"screenshots in {args.out}")
     return 1 if check.failed else 0
