@@ -1,7 +1,7 @@
 """What lever-flow does when things go wrong: every fault of issue #23 against a scratch store and the
 emulator, as a user's shell meets it (the ``lever-flow`` console script in a subprocess).
 
-    python benchmarks/faults.py [--only NAME,NAME] [--keep DIR]
+    python benchmarks/faults.py [--only NAME,NAME] [--stops N] [--keep DIR]
 
 Each case runs in a folder of its own (its default store, and TMPDIR inside it). One table row a case: what
 happened (the last line the command said), its exit code, the runs it left RUNNING in the store, the servos'
@@ -406,12 +406,15 @@ CASES = {
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", type=lambda text: text.split(","), default=list(CASES))
+    parser.add_argument("--stops", type=int, default=RANDOM_STOPS, help="stops of the stops-anywhere case")
     parser.add_argument("--keep", type=Path, help="keep the cases' folders here (default: a temporary one)")
     args = parser.parse_args()
     unknown = [name for name in args.only if name not in CASES]
     if unknown:
         parser.error(f"unknown case {unknown[0]!r}; cases: {', '.join(CASES)}")
     root = args.keep or Path(tempfile.mkdtemp(prefix="lever-flow-faults-"))
+    global RANDOM_STOPS
+    RANDOM_STOPS = args.stops
     rows = []
     for name in args.only:
         start = time.monotonic()
