@@ -200,15 +200,15 @@ def stopped_by(root: Path, number: int, stage: str) -> Row:
     return row(f"{name} during {stage}", scratch, process.returncode, last_line(err))
 
 
-def stops_anywhere(root: Path) -> Row:
-    """RANDOM_STOPS stops (SIGTERM, Ctrl-C, SIGHUP in turn) at random moments of a fine-tune's first
+def stops_anywhere(root: Path, stops: int = RANDOM_STOPS) -> Row:
+    """``stops`` stops (SIGTERM, Ctrl-C, SIGHUP in turn) at random moments of a fine-tune's first
     seconds, beside a busy process as in a loaded CI: a stop can land in any library's middle. Each must
     end the command within a minute, with its exit code, without a traceback, leaving nothing RUNNING."""
     signals = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     hung, tracebacks, codes, running, left, slowest = 0, 0, set(), 0, [], 0.0
     try:
-        for attempt in range(RANDOM_STOPS):
+        for attempt in range(stops):
             number = signals[attempt % len(signals)]
             scratch = Scratch(root, f"stop-{attempt}", QUICK + FINETUNE)
             process = scratch.start("run", str(scratch.workflow))
@@ -232,7 +232,7 @@ def stops_anywhere(root: Path) -> Row:
         busy.wait()
     said = f"{hung} hung, {tracebacks} tracebacks, exit codes {sorted(codes)}, slowest exit {slowest:.1f} s"
     return Row(
-        f"{RANDOM_STOPS} stops at random moments",
+        f"{stops} stops at random moments",
         said,
         max(codes),
         running,
@@ -413,12 +413,11 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown case {unknown[0]!r}; cases: {', '.join(CASES)}")
     root = args.keep or Path(tempfile.mkdtemp(prefix="lever-flow-faults-"))
-    global RANDOM_STOPS
-    RANDOM_STOPS = args.stops
+    cases = CASES | {"stops-anywhere": lambda root: stops_anywhere(root, args.stops)}
     rows = []
     for name in args.only:
         start = time.monotonic()
-        rows.append(CASES[name](root))
+        rows.append(cases[name](root))
         print(f"{name}: {time.monotonic() - start:.0f} s", file=sys.stderr, flush=True)
     print(f"\n{'case':<38} {'exit':>4} {'RUNNING':>7} {'torque':>12} {'left':<6} what happened")
     for r in rows:
