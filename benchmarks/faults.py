@@ -57,7 +57,7 @@ FINETUNE = """\
     kind: train
     needs: [pretrain]
     params:
-      agent: {epochs: 20, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
+      agent: {epochs: 200, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
       eval_episodes: 2
       task: {horizon: 10}
 """
@@ -224,7 +224,8 @@ def stops_anywhere(root: Path, stops: int = RANDOM_STOPS) -> Row:
                 _, err = process.communicate()
             slowest = max(slowest, time.monotonic() - sent)
             tracebacks += "Traceback" in err
-            codes.add(process.returncode)
+            # killed by the signal itself (-N: it landed in the interpreter's teardown) is 128 + N to a shell
+            codes.add(128 - process.returncode if process.returncode < 0 else process.returncode)
             running += scratch.running()
             left += [] if scratch.left() == "-" else [scratch.left()]
     finally:
