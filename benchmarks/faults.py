@@ -227,7 +227,8 @@ def stops_anywhere(root: Path, stops: int = RANDOM_STOPS) -> Row:
             # killed by the signal itself (-N: it landed in the interpreter's teardown) is 128 + N to a shell
             codes.add(128 - process.returncode if process.returncode < 0 else process.returncode)
             running += scratch.running()
-            left += [] if scratch.left() == "-" else [scratch.left()]
+            left_behind = scratch.left()
+            left += [] if left_behind == "-" else [left_behind]
     finally:
         busy.kill()
         busy.wait()

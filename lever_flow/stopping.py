@@ -49,6 +49,7 @@ def _stop(number: int, frame) -> None:
     # second SIGTERM or SIGHUP, as systemd and terminals send them; a second Ctrl-C still interrupts it
     for other in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(other, signal.SIG_IGN)
+    signal.signal(signal.SIGALRM, lambda _number, later: _raise_when_safe(later))  # RETRY_S's look again
     _raise_when_safe(frame)
 
 
@@ -57,7 +58,6 @@ def _raise_when_safe(frame) -> None:
     if not _pending:  # raised already, by a second Ctrl-C
         return
     if _in_fragile_code(frame) and time.monotonic() - _stopped_at < LONGEST_DEFERRAL_S:
-        signal.signal(signal.SIGALRM, lambda _number, later: _raise_when_safe(later))
         signal.setitimer(signal.ITIMER_REAL, RETRY_S)
         return
     _raise()

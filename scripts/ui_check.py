@@ -42,6 +42,7 @@ from pathlib import Path
 import mlflow
 
 from lever_flow import tracking
+from lever_flow.workflow.engine import stage_results
 
 ROOT = Path(__file__).resolve().parent.parent
 TIMEOUT_MS = 60_000  # the UI's first page load compiles a large bundle: slow on a busy 2-core machine
@@ -117,16 +118,6 @@ def workflow_runs(workflow: str, count: int) -> tuple[str, list[mlflow.entities.
     return experiment.experiment_id, runs
 
 
-def stage_runs(experiment_id: str, parent: mlflow.entities.Run) -> list[mlflow.entities.Run]:
-    """A workflow run's stage runs, oldest first."""
-    return mlflow.search_runs(
-        [experiment_id],
-        filter_string=f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'",
-        order_by=["attributes.start_time ASC"],
-        output_format="list",
-    )
-
-
 class Checks:
     def __init__(self) -> None:
         self.failed = 0
@@ -155,7 +146,9 @@ def main() -> int:
     mlflow.set_tracking_uri(args.tracking_uri)
     experiment_id, runs = workflow_runs(args.workflow, 2)
     newest = runs[0]
-    stages = stage_runs(experiment_id, newest)
+    # each workflow run's stage runs, oldest first
+    stages_of = {run.info.run_id: [stage for stage, _ in stage_results(run.info.run_id)] for run in runs}
+    stages = stages_of[newest.info.run_id]
     train = next((s for s in stages if s.data.tags.get(tracking.tag("kind")) == "train"), None)
     args.out.mkdir(parents=True, exist_ok=True)
     check = Checks()
@@ -211,11 +204,11 @@ def main() -> int:
 
             # 4. two seeds side by side
             if check(len(runs) == 2, f"two finished {args.workflow} workflow runs ({len(runs)} found)"):
-                compared = [s for run in runs for s in stage_runs(experiment_id, run)]
+                compared = [s for run in runs for s in stages_of[run.info.run_id]]
                 trains = urllib.parse.quote(f"tags.`{tracking.tag('kind')}` = 'train'")
                 page.goto(f"{links[args.workflow]}&compareRunsMode=CHART&searchFilter={trains}")
                 for run in runs:
-                    _expand_parents(page, stage_runs(experiment_id, run)[0])
+                    _expand_parents(page, stages_of[run.info.run_id][0])
                 check(
                     _wait(_chart(page, tracking.METRIC_TRAIN_SUCCESS)),
                     f"the train stages of both seeds in one chart of {tracking.METRIC_TRAIN_SUCCESS}",
