@@ -13,6 +13,7 @@ the arm), and what it left behind (files in its TMPDIR, partial checkpoints). Ta
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import pickle
@@ -52,6 +53,13 @@ DEPLOY = """\
       task: {horizon: 60}
 """
 QUICK = PRETRAIN.replace("epochs: 30", "epochs: 1")
+EXPLAIN = """\
+  explain:
+    kind: explain
+    needs: [deploy]
+    params:
+      second_estimator: {max_evals: 50, background_samples: 4}
+"""
 FINETUNE = """\
   finetune:
     kind: train
@@ -361,6 +369,151 @@ def port_vanishes(root: Path) -> Row:
     return deploy_row("the arm's ports vanish mid-episode", scratch, process.returncode, err)
 
 
+# --- issue #35: records a later command cannot rewrite, stores that move, resume, tampering, the database
+
+
+def stage_stopped_on_finished(root: Path, stage: str) -> Row:
+    """``stage STAGE --run-id`` on a FINISHED workflow run, stopped by SIGTERM: the workflow run's record
+    must stay as it was."""
+    scratch = Scratch(root, f"stage-{stage}-stopped", QUICK + DEPLOY + EXPLAIN)
+    first = scratch.run("run", str(scratch.workflow))
+    run_id = first.stdout.strip().splitlines()[-1].split()[-1]
+    before = scratch.client().get_run(run_id)
+    process = scratch.start("stage", stage, "--run-id", run_id)
+    wait_for(process, f"{stage}: running")
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    after = scratch.client().get_run(run_id)
+    kept = after.info.status == before.info.status and after.data.tags == before.data.tags
+    said = f"workflow run {before.info.status} -> {after.info.status}: {last_line(err)}"
+    return Row(f"SIGTERM of `stage {stage}` on a FINISHED run", said, process.returncode, scratch.running(),
+               scratch.torque(), scratch.left(), clean=kept and "Traceback" not in err)  # fmt: skip
+
+
+def copied_store(root: Path) -> Row:
+    """A project folder copied with ``cp -r``, run in the copy: refused until relocated, then it writes
+    only inside itself."""
+    original = Scratch(root, "store-original", QUICK)
+    original.run("run", str(original.workflow))
+    scratch = Scratch(root, "store-copy", QUICK)
+    subprocess.run(["cp", "-r", f"{original.dir}/.", str(scratch.dir)], check=True)
+    before = sorted(p for p in (original.dir / "mlruns").rglob("*"))
+    refused_line = last_line(scratch.run("run", str(scratch.workflow), "-S", "pretrain.agent.seed=1").stderr)
+    scratch.run("relocate")
+    ran = scratch.run("run", str(scratch.workflow), "-S", "pretrain.agent.seed=1")
+    untouched = sorted(p for p in (original.dir / "mlruns").rglob("*")) == before
+    said = f"{refused_line[:50]}...; relocated, ran: the original {'untouched' if untouched else 'WRITTEN'}"
+    return Row("a store copied with cp -r, run in the copy", said, ran.returncode, scratch.running(),
+               "-", scratch.left(), clean=untouched and "Traceback" not in ran.stderr)  # fmt: skip
+
+
+def sweep_resumed(root: Path) -> Row:
+    """A sweep stopped by Ctrl-C, one of its runs resumed twice at once: one goes ahead and finishes."""
+    scratch = Scratch(root, "sweep-resumed", PRETRAIN.replace("epochs: 30", "epochs: 3"))
+    process = scratch.start("sweep", str(scratch.workflow), "--seeds", "2")
+    wait_for(process, "[2/2]")
+    wait_for(process, "    pretrain: running")
+    process.send_signal(signal.SIGINT)
+    process.communicate(timeout=120)
+    (killed,) = [r for r in scratch.runs() if r.data.tags.get("lever_flow.seed") == "1"]
+    resumes = [scratch.start("run", str(scratch.workflow), "--resume", killed.info.run_id) for _ in range(2)]
+    ends = [p.communicate(timeout=600) for p in resumes]
+    codes = sorted(p.returncode for p in resumes)
+    status = scratch.client().get_run(killed.info.run_id).info.status
+    said = f"two resumes at once: exit codes {codes}, the run {status}"
+    return Row("a stopped sweep's run resumed, twice at once", said, max(codes), scratch.running(), "-",
+               scratch.left(), clean=codes == [0, 2] and status == "FINISHED"
+               and not any("Traceback" in err for _, err in ends))  # fmt: skip
+
+
+TAMPERINGS = (
+    "empty config",
+    "three sizes",
+    "string hidden_sizes",
+    "negative sizes",
+    "wide layers",
+    "symlink",
+)
+
+
+def tampered_policy(root: Path, change: str) -> Row:
+    """A registered policy's file changed in the store, then ``lever-flow deploy`` of it."""
+    import torch
+
+    scratch = Scratch(root, "tampered-" + change.replace(" ", "-"), QUICK)
+    scratch.run("run", str(scratch.workflow))
+    (pretrain,) = [r for r in scratch.runs() if r.data.tags.get("lever_flow.stage") == "pretrain"]
+    (model,) = scratch.client().search_logged_models(
+        [pretrain.info.experiment_id], filter_string=f"source_run_id = '{pretrain.info.run_id}'"
+    )
+    stored = Path(model.artifact_location.removeprefix("file://")) / artefacts.POLICY_IN_MODEL
+    if change == "symlink":
+        stored.unlink()
+        stored.symlink_to("/etc/passwd")
+    else:
+        state = torch.load(stored, weights_only=True)
+        state = {**state, "config": dict(state["config"])}
+        if change == "empty config":
+            state["config"] = {}
+        elif change == "three sizes":
+            state["sizes"] = list(state["sizes"])[:3]
+        elif change == "string hidden_sizes":
+            state["config"]["hidden_sizes"] = "256"
+        elif change == "negative sizes":
+            state["sizes"] = [-19, 1, 4, 100]
+        elif change == "wide layers":
+            state["config"]["hidden_sizes"] = [30_000, 30_000]
+        torch.save(state, stored)
+    result = scratch.run("deploy", "models:/lever-flow-policy/1")
+    return row(f"tampered policy: {change}", scratch, result.returncode, last_line(result.stderr))
+
+
+def database_broken(root: Path, how: str) -> Row:
+    """The tracking database read-only (chattr +i: root writes through permissions) or on a full disk."""
+    scratch = Scratch(root, f"database-{how}", QUICK)
+    scratch.run("run", str(scratch.workflow))
+    if how == "read-only":
+        db = scratch.dir / "mlflow.db"
+        subprocess.run(["chattr", "+i", str(db)], check=True)
+        try:
+            result = scratch.run("run", str(scratch.workflow), "-S", "pretrain.agent.seed=1")
+        finally:
+            subprocess.run(["chattr", "-i", str(db)], check=True)
+        return row("read-only tracking database", scratch, result.returncode, last_line(result.stderr))
+    full = (  # the store's folder on a small disk of the command's own, filled
+        "unshare", "--mount", "sh", "-c",
+        "mkdir -p disk && mount -t tmpfs -o size=64m tmpfs disk "
+        "&& cp -r mlflow.db mlruns workflow.yaml disk/ "
+        '&& cd disk && "$0" relocate > /dev/null && (dd if=/dev/zero of=filler bs=64k 2> /dev/null; true) '
+        '&& "$0" "$@"; code=$?; cp mlflow.db ../after.db; exit $code',
+    )  # fmt: skip
+    result = scratch.run("run", "workflow.yaml", "-S", "pretrain.agent.seed=1", wrapper=full)
+    import sqlite3
+
+    with sqlite3.connect(scratch.dir / "after.db") as after:
+        running = after.execute("SELECT count(*) FROM runs WHERE status = 'RUNNING'").fetchone()[0]
+    said = last_line(result.stderr)
+    clean = "Traceback" not in result.stderr
+    return Row("a full disk under the tracking database", said, result.returncode, running, "-", "-", clean)
+
+
+def deploy_killed(root: Path) -> Row:
+    """``kill -9`` of a deploy on the emulator, then ``lever-flow runs``: its scratch folder goes too."""
+    scratch = Scratch(root, "kill-9-deploy", QUICK)
+    scratch.run("run", str(scratch.workflow))
+    process = scratch.start("deploy", "models:/lever-flow-policy/1", "-S", "deploy.task.horizon=200")
+    deadline = time.monotonic() + 120
+    while not list((scratch.dir / "tmp").glob("lever-flow-*/lever-flow-*")) and time.monotonic() < deadline:
+        time.sleep(0.2)  # the emulator is up
+    time.sleep(2.0)
+    process.kill()
+    process.wait()
+    left_after_kill = len(list((scratch.dir / "tmp").glob("lever-flow-*")))
+    scratch.run("runs")
+    return row("kill -9 during a deploy, then `runs`", scratch, process.returncode,
+               f"{left_after_kill} scratch folder after the kill; then `runs` removes it")  # fmt: skip
+
+
 def bomb() -> str:
     text = "a: &a [x, x, x, x, x, x, x, x, x]\n"
     for before, name in zip("abcdefgh", "bcdefghi"):
@@ -402,6 +555,39 @@ CASES = {
     "stage-name": lambda root: refused(
         root, "stage name pre'train", QUICK.replace("  pretrain:", "  pre'train:"), "--dry-run"
     ),
+    "stage-explain-stopped": lambda root: stage_stopped_on_finished(root, "explain"),
+    "stage-deploy-stopped": lambda root: stage_stopped_on_finished(root, "deploy"),
+    "copied-store": copied_store,
+    "sweep-resumed": sweep_resumed,
+    **{
+        f"tampered-{change.replace(' ', '-')}": functools.partial(tampered_policy, change=change)
+        for change in TAMPERINGS
+    },
+    "max-evals": lambda root: refused(
+        root,
+        "max_evals=1e9",
+        QUICK + DEPLOY + EXPLAIN,
+        "--dry-run",
+        "-S",
+        "explain.second_estimator.max_evals=1000000000",
+    ),  # fmt: skip
+    "explain-threads": lambda root: refused(
+        root,
+        "explain.torch_threads=100000",
+        QUICK + DEPLOY + EXPLAIN,
+        "--dry-run",
+        "-S",
+        "explain.torch_threads=100000",
+    ),  # fmt: skip
+    "read-only-database": lambda root: database_broken(root, "read-only"),
+    "full-database": lambda root: database_broken(root, "full"),
+    "name-path": lambda root: refused(
+        root, "workflow name ../../x", QUICK.replace("name: faults", "name: ../../x")
+    ),
+    "name-reserved": lambda root: refused(
+        root, "workflow name deploys", QUICK.replace("name: faults", "name: deploys")
+    ),
+    "kill-9-deploy": deploy_killed,
 }
 
 

@@ -6,7 +6,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from lever_flow.envs import task
-from lever_flow.envs.randomization import Dynamics, sample_dynamics
+from lever_flow.envs.randomization import Dynamics, jittered_latency, sample_dynamics
+from lever_flow.envs.reality import NOMINAL, RealityProfile
 from lever_flow.envs.sim import LeverSim, SimState
 
 
@@ -19,11 +20,18 @@ class LeverEnv(gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
 
-    def __init__(self, sim: LeverSim, config: task.TaskConfig | None = None, render_mode: str | None = None):
+    def __init__(
+        self,
+        sim: LeverSim,
+        config: task.TaskConfig | None = None,
+        render_mode: str | None = None,
+        reality: RealityProfile = NOMINAL,
+    ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r} is not one of {self.metadata['render_modes']}")
         self.sim = sim
         self.config = config or task.TaskConfig()
+        self.reality = reality  # a held-out arm (envs/reality.py): the back-end applies its physics
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": round(1 / self.config.control_period)}
         unbounded = {"low": -np.inf, "high": np.inf, "dtype": np.float32}
@@ -39,7 +47,8 @@ class LeverEnv(gym.Env):
         self.dynamics = Dynamics()
         self._steps = 0
         self._state: SimState | None = None
-        self._delayed_action: np.ndarray | None = None
+        self._lever_angle = 0.0
+        self._delayed_actions: list[np.ndarray] = []  # applied one step late each (oldest first)
 
     @property
     def horizon(self) -> int:
@@ -61,20 +70,27 @@ class LeverEnv(gym.Env):
             episode.lever_position, episode.heading, episode.lever_angle, arm, gripper, self.dynamics
         )
         self._steps = 0
-        self._state = self.sim.state()
-        # with a one-step delay the first step applies "hold still, keep the gripper as it is"
-        self._delayed_action = np.array([0.0, 0.0, 0.0, 1.0 if episode.start == "home" else -1.0])
+        self._measure()
+        # a delayed episode's first steps apply "hold still, keep the gripper as it is"
+        hold = np.array([0.0, 0.0, 0.0, 1.0 if episode.start == "home" else -1.0])
+        self._delayed_actions = [hold] * (self.dynamics.action_delay + self.reality.action_delay_steps)
         return self._observation(), self._info()
 
     def step(self, action):
         if self.episode is None:
             raise RuntimeError("call reset() before step()")
-        if self.dynamics.action_delay:
-            action, self._delayed_action = self._delayed_action, np.asarray(action, dtype=float)
+        if self._delayed_actions:
+            self._delayed_actions.append(np.asarray(action, dtype=float))
+            action = self._delayed_actions.pop(0)
         arm_targets, gripper_target = task.joint_targets(self._state.joint_positions, action, self.config)
-        self.sim.step(np.array([self.episode.heading, *arm_targets]), gripper_target)
+        targets = np.array([self.episode.heading, *arm_targets])
+        delay = self._command_delay()
+        if delay:
+            self.sim.step(targets, gripper_target, command_delay=delay)
+        else:
+            self.sim.step(targets, gripper_target)
         self._steps += 1
-        self._state = self.sim.state()
+        self._measure()
         obs = self._observation()
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"]))
         truncated = self._steps >= self.config.horizon
@@ -88,6 +104,25 @@ class LeverEnv(gym.Env):
     def close(self):
         self.sim.close()
 
+    def _command_delay(self) -> float:
+        """How late this step's goal positions arrive (s): the arm's latency and the episode's, jittered."""
+        return jittered_latency(
+            self.reality.command_latency + self.dynamics.command_latency,
+            self.reality.latency_jitter + self.dynamics.latency_jitter,
+            self.np_random,
+        )
+
+    def _measure(self) -> None:
+        """Read the back-end's state, and the lever's angle as its sensor reports it: on the arm the sensor
+        is the only judge of where the lever is, so the reward and success see that reading too."""
+        self._state = self.sim.state()
+        self._lever_angle = self._state.lever_angle
+        reality, count = self.reality, self.reality.lever_count or self.dynamics.lever_count
+        if reality.lever_gain_error or reality.lever_noise:
+            self._lever_angle = reality.lever_signal(self._lever_angle, self.np_random)
+        if count:
+            self._lever_angle = round(self._lever_angle / count) * count
+
     def _observation(self) -> dict[str, np.ndarray]:
         s = self._state
         observation = task.observation(
@@ -95,19 +130,19 @@ class LeverEnv(gym.Env):
             s.joint_velocities,
             self.episode.lever_position,
             s.end_effector,
-            s.lever_angle,
+            self._lever_angle,
         )
         if self.dynamics.observation_noise:  # sensing noise on what the policy sees; rewards stay true
             noise = self.np_random.normal(0.0, self.dynamics.observation_noise, observation.shape)
             observation = (observation + noise).astype(np.float32)
         return {
             "observation": observation,
-            "achieved_goal": np.array([s.lever_angle], dtype=np.float32),
+            "achieved_goal": np.array([self._lever_angle], dtype=np.float32),
             "desired_goal": np.array([self.episode.goal], dtype=np.float32),
         }
 
     def _info(self) -> dict:
-        error = abs(self._state.lever_angle - self.episode.goal)
+        error = abs(self._lever_angle - self.episode.goal)
         return {
             "is_success": bool(error < self.config.success_threshold),
             "lever_angle_error": float(error),

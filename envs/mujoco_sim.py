@@ -16,6 +16,7 @@ from lever_flow.envs.params import (
     lever_inertial,
 )
 from lever_flow.envs.randomization import Dynamics
+from lever_flow.envs.reality import NOMINAL, RealityProfile
 from lever_flow.envs.sim import SimState
 from lever_flow.envs.task import TaskConfig
 
@@ -39,7 +40,13 @@ _RANDOMISED = (
 class MuJoCoSim:
     """OpenMANIPULATOR-X and lever in MuJoCo: XM430-like position servos, coupled fingers, lever friction."""
 
-    def __init__(self, control_period: float = TaskConfig.control_period, gui: bool = False):
+    def __init__(
+        self,
+        control_period: float = TaskConfig.control_period,
+        gui: bool = False,
+        reality: RealityProfile = NOMINAL,
+    ):
+        self.reality = reality
         self.model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
         self.data = mujoco.MjData(self.model)
         self.substeps = max(1, round(control_period / self.model.opt.timestep))
@@ -55,6 +62,14 @@ class MuJoCoSim:
         self._lever_link = m.body(LEVER.links[1].name).id
         self._stick, self._handle = (m.geom(f"{LEVER.links[1].name}_geom{i}").id for i in range(2))
         self._arm_actuators = [m.actuator(name).id for name in ARM_JOINT_NAMES]
+        self._arm_dofs = np.array([m.joint(name).dofadr[0] for name in ARM_JOINT_NAMES])
+        if reality.command_latency + reality.latency_jitter >= control_period:
+            raise ValueError(
+                f"reality {reality.name}: a command latency of up to "
+                f"{reality.command_latency + reality.latency_jitter} s is a control period or more: give "
+                "whole periods as action_delay_steps"
+            )
+
         self._nominal = {name: getattr(m, name).copy() for name in _RANDOMISED}
         self._renderer = None
         self._viewer = None
@@ -70,6 +85,7 @@ class MuJoCoSim:
         positions = np.array([*arm_joints, gripper, gripper], dtype=float)
         d.qpos[self._qpos] = positions
         d.ctrl[:] = positions[:5]
+        self._goal = None  # the targets of the last step, which hold while the next ones are late
         self.place_lever(lever_position, heading, lever_angle)
 
     def place_lever(self, lever_position, heading: float, lever_angle: float) -> None:
@@ -100,18 +116,44 @@ class MuJoCoSim:
         m.geom_aabb[self._stick, 5] = half
         m.geom_rbound[self._stick] = float(np.linalg.norm(m.geom_size[self._stick]))
         m.geom_pos[self._handle, 2] = dynamics.handle_length
-        gain = dynamics.actuator_gain_scale
-        for i in self._arm_actuators:  # stiffer or softer servos, still critically damped
+        reality = self.reality
+        m.dof_frictionloss[self._lever_dof] *= reality.lever_friction_scale
+        m.dof_damping[self._lever_dof] *= reality.lever_damping_scale
+        m.dof_frictionloss[self._arm_dofs] *= reality.joint_friction_scale
+        # joint 1 holds the arm's plane: not the policy's
+        stiffness = (1.0, *np.multiply(reality.servo_stiffness, dynamics.joint_gains))
+        for i, own in zip(self._arm_actuators, stiffness, strict=True):
+            gain = dynamics.actuator_gain_scale * own  # stiffer or softer servos, still critically damped
             m.actuator_gainprm[i, 0] *= gain
             m.actuator_biasprm[i, 1] *= gain
             m.actuator_biasprm[i, 2] *= gain**0.5
 
-    def step(self, arm_targets, gripper_target) -> None:
-        self.data.ctrl[:4] = arm_targets
-        self.data.ctrl[4] = gripper_target
-        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+    def step(self, arm_targets, gripper_target, command_delay: float = 0.0) -> None:
+        """One control period; with ``command_delay`` (s) the previous targets hold that long first, as a
+        late goal position does on the servos."""
+        targets = np.array([*arm_targets, gripper_target])
+        late = min(round(command_delay / self.model.opt.timestep), self.substeps)
+        if not (late or self.reality.backlash):
+            self.data.ctrl[:5] = targets
+            mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        else:  # substep by substep: when the targets arrive, the play in the gears
+            held = self.data.ctrl[:5].copy() if self._goal is None else self._goal
+            for substep in range(self.substeps):
+                self.substep(held if substep < late else targets)
+        self._goal = targets
         if self._viewer is not None:
             self._viewer.sync()
+
+    def substep(self, targets: np.ndarray) -> None:
+        """One physics step towards the servos' goal ``targets`` (joints 1-4, then the fingers), through the
+        play in the gears: a servo drives only once its output has taken up the backlash."""
+        d = self.data
+        d.ctrl[:5] = targets
+        if self.reality.backlash:
+            arm = d.qpos[self._qpos[1:4]]
+            error = targets[1:4] - arm
+            d.ctrl[1:4] = arm + np.sign(error) * np.maximum(np.abs(error) - self.reality.backlash / 2, 0)
+        mujoco.mj_step(self.model, d)
 
     def state(self) -> SimState:
         d = self.data
@@ -140,6 +182,12 @@ class MuJoCoSim:
 class LeverMuJoCoEnv(LeverEnv):
     """``lever_flow/LeverMuJoCo-v0``: the lever task in MuJoCo."""
 
-    def __init__(self, config: TaskConfig | None = None, render_mode: str | None = None):
+    def __init__(
+        self,
+        config: TaskConfig | None = None,
+        render_mode: str | None = None,
+        reality: RealityProfile = NOMINAL,
+    ):
         config = config or TaskConfig()
-        super().__init__(MuJoCoSim(config.control_period, gui=render_mode == "human"), config, render_mode)
+        sim = MuJoCoSim(config.control_period, gui=render_mode == "human", reality=reality)
+        super().__init__(sim, config, render_mode, reality)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shlex
 import subprocess
 import sys
@@ -14,21 +15,25 @@ from typer.core import TyperGroup
 
 from lever_flow import stopping
 from lever_flow.envs import BACKENDS
+from lever_flow.envs.reality import PROFILES
 
 
 class Commands(TyperGroup):
-    """The commands, with a tracking store that cannot be used as one line (any command that opens the
-    store can meet one)."""
+    """The commands, with a tracking store that cannot be used, or a database that cannot be written, as
+    one line (any command that opens the store can meet one)."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except Exception as error:
-            from lever_flow.tracking import TrackingError  # imports MLflow: only once something failed
+            from lever_flow.tracking import TrackingError, database_failure  # MLflow: once something failed
 
-            if not isinstance(error, TrackingError):
+            if isinstance(error, TrackingError):
+                _fail(str(error))
+            failure = database_failure(error)
+            if failure is None:
                 raise
-            _fail(str(error))
+            _fail(failure)
 
 
 app = typer.Typer(
@@ -250,15 +255,20 @@ def _command(*args: str, overrides: list[str] | None, tracking_uri: str | None) 
 
 def _has_display() -> bool:
     """Whether a window can open here (X11 or Wayland)."""
-    import os
 
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def _interrupted(error, then: str) -> None:
     """Ctrl-C in a workflow run: what it stopped, and ``then``, how to go on."""
-    stage = f"stage {error.stage}, " if error.stage else ""
-    typer.echo(f"{stopping.name()}: workflow run {error.run_id} ({stage}marked KILLED); {then}", err=True)
+    if error.workflow_marked:
+        stage = f"stage {error.stage}, " if error.stage else ""
+        what = f"workflow run {error.run_id} ({stage}marked KILLED)"
+    elif error.stage:
+        what = f"stage {error.stage} marked KILLED (workflow run {error.run_id} left as it was)"
+    else:
+        what = f"nothing ran (workflow run {error.run_id} left as it was)"
+    typer.echo(f"{stopping.name()}: {what}; {then}", err=True)
     raise typer.Exit(stopping.exit_code())
 
 
@@ -281,7 +291,7 @@ def run(
     tracking_uri: DefaultTrackingUri = None,
 ) -> None:
     """Run a workflow; prints the workflow's MLflow run id."""
-    from lever_flow.workflow.engine import run_workflow
+    from lever_flow.workflow.engine import resumed_workflow, run_workflow
     from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError
     from lever_flow.workflow.loader import load_workflow
 
@@ -297,6 +307,8 @@ def run(
                 needs = f" <- {', '.join(stage.needs)}" if stage.needs else ""
                 typer.echo(f"{name}: {stage.kind}{needs}")
             return
+        if resume is not None:  # the parameters the run recorded: a sweep's seed too, with no re-passing
+            loaded = resumed_workflow(loaded, resume, tuple(set_ or ()), tracking_uri, echo=typer.echo)
         run_id = run_workflow(
             loaded, force=tuple(force or ()), tracking_uri=tracking_uri, resume_run_id=resume, echo=typer.echo
         )
@@ -440,6 +452,26 @@ def deploy(
 
 
 @app.command()
+def relocate(tracking_uri: DefaultTrackingUri = None) -> None:
+    """Point a SQLite store that was copied or moved with its folder at the artefacts beside it (its
+    records name the folder it came from, and other commands refuse it until then)."""
+    from lever_flow import store, tracking
+
+    uri = tracking.configure(tracking_uri, existing=True, moved_ok=True)
+    db = store.database(uri)
+    if db is None:
+        _fail(f"{uri} is not a SQLite store: only a SQLite store's folder holds its artefacts")
+    root = store.artefact_root(db)
+    if not root.is_dir():
+        _fail(f"{db} has no {store.ARTEFACT_FOLDER}/ beside it: copy the store's folder whole, with it")
+    roots, rows = store.relocate(db, tracking.OWNER_TAG)
+    if not roots:
+        typer.echo(f"{db} keeps its artefacts in {root} already: nothing to do")
+        return
+    typer.echo(f"{db}: {rows} records moved from {', '.join(map(str, roots))} to {root}")
+
+
+@app.command()
 def ui(
     port: Annotated[int, typer.Option(min=1, max=65535, help="Port of the MLflow UI on 127.0.0.1.")] = 5000,
     tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
@@ -451,7 +483,6 @@ def ui(
     ] = 1,
 ) -> None:
     """Start the MLflow UI on the current store (a tracking server serves its own: open its address)."""
-    import os
     import socket
 
     from lever_flow import tracking
@@ -497,7 +528,6 @@ def _echo_runs_links(ui_url: str) -> None:
 def stop_group(process: subprocess.Popen, timeout: float = 10.0) -> None:
     """End ``process`` and its whole process group: SIGTERM, then SIGKILL what is left after ``timeout`` s."""
     import contextlib
-    import os
     import signal
     import time
 
@@ -544,6 +574,13 @@ def emulate(
     exit_with_parent: Annotated[
         bool, typer.Option(help="Stop when the process that started it ends (a deploy's emulator).")
     ] = False,
+    reality: Annotated[
+        str,
+        typer.Option(
+            help=f"Emulate another arm than the model: one of {', '.join(PROFILES)} (docs/hardware.md).",
+            metavar="PROFILE",
+        ),
+    ] = "nominal",
 ) -> None:
     """Emulate the arm's servo bus and lever sensor on two pseudo-terminals, MuJoCo behind them.
 
@@ -555,11 +592,16 @@ def emulate(
 
     from lever_flow.envs.emulator.server import Emulator, Fault
     from lever_flow.envs.hardware.robot import HardwareConfig
+    from lever_flow.envs.reality import profile
 
     try:
         faults = tuple(Fault.parse(text) for text in fault or ())
     except ValueError as error:
         _fail(f"--fault: {error}")
+    try:
+        arm = profile(reality)
+    except ValueError as error:
+        _fail(f"--reality: {error}")
 
     def say(line: str) -> None:
         typer.echo(line)
@@ -576,7 +618,9 @@ def emulate(
             except ValueError as error:
                 _fail(f"{option}: {error}")
     try:
-        emulator = Emulator(config, faults, log=say, late=late, exit_with_parent=exit_with_parent)
+        emulator = Emulator(
+            config, faults, log=say, late=late, exit_with_parent=exit_with_parent, reality=arm
+        )
     except ValueError as error:
         _fail(f"--late: {error}")
     signal.signal(signal.SIGTERM, lambda *_: emulator.stop())
@@ -614,7 +658,6 @@ def view(
 ) -> None:
     """Open an episode's Rerun recording (3D replay beside its time series) in the Rerun viewer; for an
     explain stage, the explained episode with its SHAP attributions on the same timeline."""
-    import os
 
     from lever_flow import tracking
     from lever_flow.workflow.queries import RecordingNotFound, download_recordings, find_recordings

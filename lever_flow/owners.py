@@ -15,9 +15,9 @@ from pathlib import Path
 import mlflow
 from mlflow.entities import Run, RunStatus
 
-from lever_flow.tracking import ERROR_TAG, tag
+from lever_flow.tracking import ERROR_TAG, OWNER_TAG, is_server, tag
 
-HOST_TAG, PID_TAG, STARTED_TAG = tag("host"), tag("pid"), tag("process_start")
+HOST_TAG, PID_TAG, STARTED_TAG = tag("host"), OWNER_TAG, tag("process_start")
 ORPHAN_ERROR = "its process ended without ending the run (killed, or the machine stopped)"
 
 
@@ -81,3 +81,41 @@ def end_orphans(experiment_ids: list[str]) -> list[str]:
             client.set_terminated(run.info.run_id, RunStatus.to_string(RunStatus.KILLED))
             ended.append(run.info.run_id)
     return ended
+
+
+def claim(run_id: str) -> bool:
+    """Mark the run ``run_id`` RUNNING by this process unless it is RUNNING already; False if it was. In a
+    database store the test and the claim are one transaction, so of two commands resuming the same run at
+    once one wins. A tracking server's API has no such transaction: there the caller's status check is all
+    (two resumes in the same second can both go ahead)."""
+    uri = mlflow.get_tracking_uri()
+    if is_server(uri):
+        return True
+    import sqlalchemy
+
+    engine = sqlalchemy.create_engine(uri, connect_args={"timeout": 30} if uri.startswith("sqlite") else {})
+    try:
+        with engine.begin() as connection:  # one transaction: committed whole, or rolled back
+            claimed = connection.execute(
+                sqlalchemy.text(
+                    "UPDATE runs SET status = 'RUNNING', end_time = NULL "
+                    "WHERE run_uuid = :run AND status != 'RUNNING'"
+                ),
+                {"run": run_id},
+            ).rowcount
+            if not claimed:
+                return False
+            tags = owner_tags()
+            connection.execute(
+                sqlalchemy.text("DELETE FROM tags WHERE run_uuid = :run AND key IN :keys").bindparams(
+                    sqlalchemy.bindparam("keys", expanding=True)
+                ),
+                {"run": run_id, "keys": list(tags)},
+            )
+            connection.execute(
+                sqlalchemy.text("INSERT INTO tags (key, value, run_uuid) VALUES (:key, :value, :run)"),
+                [{"key": key, "value": value, "run": run_id} for key, value in tags.items()],
+            )
+    finally:
+        engine.dispose()
+    return True

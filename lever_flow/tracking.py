@@ -17,6 +17,8 @@ from urllib.parse import urlparse
 import mlflow
 from mlflow.store.db.db_types import DATABASE_ENGINES
 
+from lever_flow import store
+
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; artefacts under ./mlruns
 SERVER_TIMEOUT_S = 5.0  # a tracking server that has not answered by then is not there
 TAG_PREFIX = "lever_flow."
@@ -55,6 +57,7 @@ def tag(name: str) -> str:
 
 
 ERROR_TAG = tag("error")  # why a run failed or was killed, in one line
+OWNER_TAG = tag("pid")  # on every run lever-flow starts: the process that runs it (owners.py)
 # a sweep's runs (``lever-flow sweep``)
 SWEEP_TAG = tag("sweep")  # on the sweep run: what it sweeps
 SWEEP_RUN_TAG = tag("sweep_run")  # on each workflow run of a sweep: the sweep run's id
@@ -67,6 +70,48 @@ MODEL_URI_TAG = tag("model_uri")  # on a deploy run outside any workflow: the po
 TORCH_THREADS_TAG = tag("torch_threads")  # on each stage run that computes: the torch threads it ran with
 
 
+def end_active_runs(status: str, error: str) -> None:
+    """End every run this process has open (a stage run and its workflow run, say) with ``status`` and
+    ``error``, the one line that says why, in ``ERROR_TAG``; where the database itself cannot be written
+    (read-only, a full disk) there is nothing to record, and the error that led here is the one to tell."""
+    while (run := mlflow.active_run()) is not None:
+        try:
+            mlflow.MlflowClient().set_tag(run.info.run_id, ERROR_TAG, error)
+            mlflow.end_run(status=status)
+        except mlflow.exceptions.MlflowException as failure:
+            if database_failure(failure) is None:
+                raise
+            return
+
+
+# what SQLite says when the database cannot be written, and what to do about it
+DATABASE_FAILURES = {
+    "readonly database": "it is read-only: make it and its folder writable, or use another store",
+    "database or disk is full": "its disk is full: free space there, or use another store",
+    "unable to open database file": "it cannot be opened: check its folder exists and is writable",
+    "disk i/o error": "its disk failed a read or write: check the disk, or use another store",
+}
+
+
+def database_failure(error: BaseException) -> str | None:
+    """One line for an error whose cause is the tracking database itself (read-only, a full disk), naming
+    the database and what to do; None for any other error."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        text = str(error).lower()
+        for said, advice in DATABASE_FAILURES.items():
+            if said in text and (
+                "sqlite" in text
+                or "operationalerror" in type(error).__name__.lower()
+                or "sqlite" in type(error).__module__
+            ):
+                uri = mlflow.get_tracking_uri()
+                return f"the tracking database {store.database(uri) or uri} cannot be written: {advice}"
+        error = error.__cause__ or error.__context__
+    return None
+
+
 class TrackingError(Exception):
     """The tracking store cannot be used: nothing answers at its URI."""
 
@@ -76,10 +121,11 @@ class TrackingError(Exception):
 SYSTEM_METRICS_INTERVAL_S = 1
 
 
-def configure(tracking_uri: str | None = None, *, existing: bool = False) -> str:
+def configure(tracking_uri: str | None = None, *, existing: bool = False, moved_ok: bool = False) -> str:
     """Point MLflow at ``tracking_uri``, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db; an http(s)
     URI must answer first, and with ``existing`` a SQLite store must be there (``TrackingError`` if not:
-    commands that only read the store should not create one)."""
+    commands that only read the store should not create one). A SQLite store that records its artefacts
+    outside its folder (copied or moved) is refused, but ``moved_ok`` (to relocate it)."""
     uri = tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
     check_uri(uri, "tracking URI" if tracking_uri else "$MLFLOW_TRACKING_URI")
     if existing and missing_sqlite_store(uri):
@@ -93,8 +139,17 @@ def configure(tracking_uri: str | None = None, *, existing: bool = False) -> str
     mlflow.set_system_metrics_sampling_interval(SYSTEM_METRICS_INTERVAL_S)
     # "Started monitoring system metrics." and two lines more per stage run: a command's output is its own
     logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)
+    # a database error reaches the command as an exception, which it tells in one line: MLflow's own log
+    # of it would print it again, as tracebacks (and its "Creating initial MLflow database tables...")
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
     if uri.startswith("sqlite:///"):
         _open_sqlite_store(uri)
+        if not moved_ok:
+            try:
+                command = "lever-flow relocate" + (f" --tracking-uri {uri}" if tracking_uri else "")
+                store.check_in_place(store.database(uri), OWNER_TAG, command)
+            except store.StoreMoved as error:
+                raise TrackingError(str(error)) from None
     return uri
 
 
@@ -105,14 +160,10 @@ def _open_sqlite_store(uri: str) -> None:
     folder = Path(uri.removeprefix("sqlite:///")).resolve().parent
     folder.mkdir(parents=True, exist_ok=True)
     descriptor = os.open(folder, os.O_RDONLY)
-    creating = logging.getLogger("mlflow.store.db.utils")  # "Creating initial MLflow database tables..."
-    level = creating.level
-    try:
+    try:  # quietly ("Creating initial MLflow database tables...": configure set that logger's level)
         fcntl.flock(descriptor, fcntl.LOCK_EX)
-        creating.setLevel(logging.WARNING)  # a command's output is its own: one line when it fails
         mlflow.MlflowClient(uri).search_experiments(max_results=1)
     finally:
-        creating.setLevel(level)
         os.close(descriptor)  # and with it the lock
 
 
@@ -180,13 +231,14 @@ def ui_runs_links(ui_url: str) -> list[tuple[str, str]]:
 
 
 def experiment_id(name: str, description: str = "") -> str:
-    """The experiment of a workflow, created on first use (MLflow's default artefact root: ./mlruns); two
+    """The experiment of a workflow, created on first use (a SQLite store's in ``mlruns/NAME`` beside it); two
     processes creating it at once both get it. Tagged as model training, with the workflow's
     ``description`` as its own, so that the UI opens it on its runs."""
     experiment = mlflow.get_experiment_by_name(name)
     if experiment is None:
-        try:
-            mlflow.create_experiment(name)
+        db = store.database(mlflow.get_tracking_uri())
+        try:  # a SQLite store's artefacts beside it, wherever the command runs: a folder you can move
+            mlflow.create_experiment(name, store.experiment_location(db, name) if db else None)
         except mlflow.exceptions.MlflowException as error:
             if error.error_code != "RESOURCE_ALREADY_EXISTS":  # else another process created it meanwhile
                 raise

@@ -17,7 +17,7 @@ def env(request):
 def smoke(tmp_path_factory):
     """One smoke workflow run (pretrain seed 3) in a store of its own, shared by the CLI's and the workflow's
     checks (the CLI's only read it): its directory, the workflow run's id and the finished command."""
-    from test_workflow import SMOKE, lever_flow
+    from helpers import SMOKE, lever_flow
 
     cwd = tmp_path_factory.mktemp("smoke")
     result = lever_flow(cwd, "run", str(SMOKE), "-S", "pretrain.agent.seed=3")

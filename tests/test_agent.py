@@ -12,6 +12,7 @@ import pytest
 import torch
 from point_env import PointGoalEnv
 from tensordict import TensorDict
+from tiny import LEARNS
 
 from lever_flow.agent import exploration
 from lever_flow.agent.agent import make_agent
@@ -20,15 +21,7 @@ from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.loop import evaluate, train
 from lever_flow.agent.normalizer import Normalizer
 
-TINY = AgentConfig(
-    hidden_sizes=(64, 64),
-    batch_size=128,
-    epochs=12,
-    episodes_per_epoch=10,
-    updates_per_cycle=20,
-    test_episodes=20,
-    torch_threads=1,
-)
+TINY = LEARNS
 
 
 def test_defaults_are_the_papers():
@@ -369,6 +362,19 @@ def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_pat
         assert torch.equal(x, y)
 
 
+def test_a_checkpoint_at_its_last_epoch_saved_again_keeps_its_replay_for_a_fine_tune_downstream(tmp_path):
+    # a train stage stopped after its last epoch's checkpoint and resumed trains nothing more, then saves
+    done = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
+    save_checkpoint(done.agent, tmp_path / "stopped.pt", include_replay=True)
+    stopped = load_agent(tmp_path / "stopped.pt")
+    resumed = train(PointGoalEnv, done.agent.config, agent=stopped, progress=False)
+    assert resumed.history == []
+    save_checkpoint(resumed.agent, tmp_path / "resumed.pt", include_replay=True)
+    config = dataclasses.replace(TINY, upstream_replay_share=0.5)
+    fine_tune = fine_tune_agent(tmp_path / "resumed.pt", config)
+    assert fine_tune.upstream_episodes.shape == done.agent.replay.episodes().shape
+
+
 class _Planted:
     """What a hostile checkpoint would carry: an object whose unpickling runs code."""
 
@@ -441,3 +447,48 @@ def test_a_policy_file_holds_the_policy_alone_and_one_whose_tensors_do_not_fit_i
     torch.save(state, tmp_path / "mismatched.pt")
     with pytest.raises(CheckpointError, match=r"mismatched\.pt: its policy does not fit its settings"):
         load_policy(tmp_path / "mismatched.pt")
+
+
+def _tampered(state: dict, change: str) -> dict:
+    """A policy file's contents, changed as a hostile or damaged store might hand them over."""
+    state = {**state, "config": dict(state["config"])}
+    if change == "empty config":
+        state["config"] = {}
+    elif change == "config not a mapping":
+        state["config"] = [1, 2]
+    elif change == "three sizes":
+        state["sizes"] = state["sizes"][:3]
+    elif change == "negative sizes":
+        state["sizes"] = [-19, 1, 4, 100]
+    elif change == "string hidden_sizes":
+        state["config"]["hidden_sizes"] = "256"
+    elif change == "30,000-wide layers":
+        state["config"]["hidden_sizes"] = [30_000, 30_000]
+    elif change == "weights of other shapes":
+        state["policy"] = {k: v[..., :1] if v.ndim else v for k, v in state["policy"].items()}
+    return state
+
+
+@pytest.mark.parametrize(
+    ("change", "said"),
+    [
+        ("empty config", "config.hidden_sizes=None is not a list of sizes"),
+        ("config not a mapping", "config is list, not the agent's settings"),
+        ("three sizes", "sizes=[20, 1, 4]: expected (observation, goal, action, horizon)"),
+        ("negative sizes", "sizes=[-19, 1, 4, 100]: expected (observation, goal, action, horizon)"),
+        ("string hidden_sizes", "config.hidden_sizes='256' is not a list of sizes"),
+        ("30,000-wide layers", "config: hidden_sizes=(30000, 30000) must be 1 to 4096 units per layer"),
+        ("weights of other shapes", "its policy does not fit its settings"),
+    ],
+)
+def test_a_tampered_policy_file_is_refused_naming_the_file_and_what_is_wrong(tmp_path, change, said):
+    from lever_flow.agent.checkpoint import CheckpointError, load_policy, save_policy
+
+    agent = make_agent(PointGoalEnv(), dataclasses.replace(TINY, hidden_sizes=(8,)))
+    save_policy(agent, tmp_path / "policy.pt")
+    state = torch.load(tmp_path / "policy.pt", weights_only=True)
+    state["sizes"] = [20, 1, 4, 100] if change == "three sizes" else list(state["sizes"])
+    torch.save(_tampered(state, change), tmp_path / "tampered.pt")
+    with pytest.raises(CheckpointError) as refused:
+        load_policy(tmp_path / "tampered.pt")
+    assert str(refused.value).startswith(f"{tmp_path / 'tampered.pt'}: ") and said in str(refused.value)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_sweep import PRETRAIN, tiny
+from helpers import PRETRAIN, tiny
 
 BIN = Path(sys.executable).parent
 

@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from helpers import ROOT, T, assert_refused, client, coded_episodes, exact_match, runs_of
 from point_env import PointGoalEnv
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from test_her import T, coded_episodes, exact_match
-from test_workflow import ROOT, assert_refused, client, runs_of
 from torch import nn
 
 from lever_flow.agent.agent import Agent, make_agent

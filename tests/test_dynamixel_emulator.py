@@ -141,3 +141,22 @@ def test_sync_read_gives_the_arm_at_rest_and_sync_write_moves_a_joint(bus):
     assert abs(now[14][0]) < 0.02 and moving, now[14]
     assert now[12][0] == pytest.approx(before[12][0], abs=0.05)  # the others stay where they were
     assert handler.write1ByteTxRx(port, 14, xm430.ADDR_TORQUE_ENABLE, 0) == (sdk.COMM_SUCCESS, 0)
+
+
+def test_an_emulated_usb_latency_is_measured_on_the_serial_port():
+    """The profile's 16 ms latency timer: every reply of the bus comes 8-24 ms late, as through a U2D2."""
+    rounds = {}
+    for reality in ("nominal", "usb_latency"):
+        with EmulatorProcess(HardwareConfig(), reality=reality) as emulator:
+            port = sdk.PortHandler(emulator.config.dynamixel_port)
+            assert port.openPort() and port.setBaudRate(xm430.BAUD_RATE)
+            handler = sdk.PacketHandler(2.0)
+            times = []
+            for _ in range(20):
+                start = time.perf_counter()
+                _sync_read(port, handler)
+                times.append(time.perf_counter() - start)
+            port.closePort()
+        rounds[reality] = sorted(times)[len(times) // 2]
+    added = rounds["usb_latency"] - rounds["nominal"]
+    assert 0.008 <= added <= 0.026, rounds

@@ -282,6 +282,7 @@ def test_an_episode_index_the_deploy_run_lacks_fails_the_run_before_anything_is_
     store, overrides, message
 ):
     before = len(_explain_runs(store))
+    parent = MlflowClient(store["uri"]).get_run(store["parent"]).info.status
     with pytest.raises(WorkflowError, match=message.format(deploy=store["deploy"])):
         _explain(store, *overrides)  # beyond the five recorded, among the ten declared: it loads
     runs = _explain_runs(store)
@@ -289,7 +290,8 @@ def test_an_episode_index_the_deploy_run_lacks_fails_the_run_before_anything_is_
     failed = runs[0]
     assert failed.info.status == RunStatus.to_string(RunStatus.FAILED)
     assert MlflowClient(store["uri"]).list_artifacts(failed.info.run_id) == []
-    assert MlflowClient(store["uri"]).get_run(store["parent"]).info.status == "FAILED"
+    # the stage run was added to the workflow run, whose own record stays as it was
+    assert MlflowClient(store["uri"]).get_run(store["parent"]).info.status == parent
 
 
 def test_a_deploy_run_without_episodes_is_refused(store):

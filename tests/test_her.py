@@ -4,42 +4,12 @@ rewards recomputed; sampling survives the storage wrapping; parallel envs never 
 import numpy as np
 import pytest
 import torch
+from helpers import T, coded_episodes, exact_match
 from point_env import PointGoalEnv
-from tensordict import TensorDict
 
 from lever_flow.agent.agent import reward_fn_of
 from lever_flow.agent.her import HindsightReplayBuffer
 from lever_flow.agent.loop import as_episodes
-
-T = 10
-
-
-def coded_episodes(first_id: int, count: int) -> TensorDict:
-    """Episodes whose entries say where they come from: observation = (episode, t); the achieved goal of
-    state t is episode * 1000 + t, so a goal tells its episode and time; real goals are -1."""
-    episode = torch.arange(first_id, first_id + count, dtype=torch.float32).view(-1, 1, 1).expand(count, T, 1)
-    time = torch.arange(T, dtype=torch.float32).view(1, -1, 1).expand(count, T, 1)
-    return TensorDict(
-        {
-            "observation": torch.cat([episode, time], -1),
-            "achieved_goal": episode * 1000 + time,
-            "desired_goal": -torch.ones(count, T, 1),
-            "action": torch.zeros(count, T, 2),
-            "next": {
-                "observation": torch.cat([episode, time + 1], -1),
-                "achieved_goal": episode * 1000 + time + 1,
-                "desired_goal": -torch.ones(count, T, 1),
-                "reward": torch.full((count, T, 1), 7.0),
-                "done": (time == T - 1).bool(),
-                "terminated": torch.zeros(count, T, 1, dtype=torch.bool),
-            },
-        },
-        batch_size=[count, T],
-    )
-
-
-def exact_match(achieved, desired):
-    return -(achieved != desired).float()
 
 
 def test_relabelled_goals_come_from_the_same_episode_strictly_after_the_transition():

@@ -147,3 +147,39 @@ def test_bad_ranges_are_refused():
         DynamicsRandomization(action_delay_probability=1.5)
     with pytest.raises(ValueError, match="home_pose_error"):
         DynamicsRandomization(home_pose_error=-0.01)
+
+
+BENCH = {"joint_gain_spread": 0.2, "command_latency": (0.0, 0.03), "latency_jitter": 0.008,
+         "lever_count_probability": 0.5}  # fmt: skip
+
+
+def test_the_benchs_ranges_draw_joint_gains_latency_and_lever_counts_and_leave_earlier_draws_as_they_were():
+    from lever_flow.envs.randomization import LEVER_COUNT_RAD, sample_dynamics
+
+    wide = dataclasses.replace(ON, **BENCH)
+    counted = 0
+    for seed in range(40):
+        plain = sample_dynamics(np.random.default_rng(seed), ON)
+        drawn = sample_dynamics(np.random.default_rng(seed), wide)
+        assert dataclasses.replace(drawn, joint_gains=(1.0,) * 3, command_latency=0.0, latency_jitter=0.0,
+                                   lever_count=0.0) == plain  # fmt: skip
+        assert all(0.8 <= g <= 1.2 for g in drawn.joint_gains) and len(set(drawn.joint_gains)) == 3
+        assert 0 <= drawn.command_latency <= 0.03 and drawn.latency_jitter == 0.008
+        assert drawn.lever_count in (0.0, LEVER_COUNT_RAD)
+        counted += drawn.lever_count > 0
+    assert 10 <= counted <= 30
+
+
+def test_an_episodes_joint_gains_reach_the_servos_and_its_counts_read_the_lever():
+    env = make(**BENCH, observation_noise=(0.0, 0.0))
+    for seed in range(50):  # an episode with a late arm and a lever read in counts
+        observation, _ = env.reset(seed=seed, options={"start": "grasp"})
+        if env.dynamics.command_latency > 0.02 and env.dynamics.lever_count:
+            break
+    counts = observation["observation"][18] / env.dynamics.lever_count
+    assert abs(counts - round(counts)) < 1e-3
+    kp = env.sim.model.actuator_gainprm[env.sim._arm_actuators[1:], 0]
+    assert len(set(np.round(kp, 6))) == 3  # each joint its own stiffness
+    env.close()
+    with pytest.raises(ValueError, match="high \\+ jitter <= 0.045 s"):
+        DynamicsRandomization(command_latency=(0.0, 0.04), latency_jitter=0.01)

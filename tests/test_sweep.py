@@ -10,43 +10,14 @@ import textwrap
 import time
 
 import pytest
-from test_workflow import client, lever_flow, runs_of
+from helpers import PRETRAIN, client, lever_flow, runs_of, tiny
 
 from lever_flow.sweep import NO_GRID, Variant, expand, parse_grid, split_values, sweep_overrides
 from lever_flow.workflow.errors import WorkflowError
 from lever_flow.workflow.loader import load_workflow
 
 # pretrain in a few seconds
-PRETRAIN = """\
-name: tiny
-stages:
-  pretrain:
-    kind: train
-    params:
-      agent: {epochs: 1, episodes_per_epoch: 2, updates_per_cycle: 2, test_episodes: 1, batch_size: 16}
-      eval_episodes: 2
-      task: {horizon: 10}
-"""
-# ...then one short episode on the emulator (or on a serial port that is not there)
-TINY = (
-    PRETRAIN
-    + """\
-  deploy:
-    kind: deploy
-    needs: [pretrain]
-    params:
-      episodes: [{start: home, lever_angle: 0.5, goal: -0.3}]
-      task: {horizon: 5}
-      hardware: {dynamixel_port: /dev/ttyNOTHERE}
-"""
-)
 GRID = ("--seeds", "2", "-S", "deploy.emulate=true,false")
-
-
-def tiny(cwd, text: str = TINY):
-    path = cwd / "tiny.yaml"
-    path.write_text(text)
-    return str(path)
 
 
 def error_lines(result) -> list[str]:

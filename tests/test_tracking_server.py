@@ -14,9 +14,9 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 import pytest
+from helpers import BIN, SMOKE, lever_flow
 from mlflow.tracking import MlflowClient
 from servers import free_port, wait_until_healthy
-from test_workflow import BIN, SMOKE, lever_flow
 
 BACKEND_STORE_ENV = "LEVER_FLOW_TEST_BACKEND_STORE_URI"
 

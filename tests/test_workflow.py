@@ -1,7 +1,6 @@
 """Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
 
 import json
-import os
 import resource
 import signal
 import subprocess
@@ -12,37 +11,7 @@ import mlflow
 import pytest
 import torch
 import yaml
-from mlflow.tracking import MlflowClient
-
-ROOT = Path(__file__).resolve().parent.parent
-SMOKE = ROOT / "workflows" / "smoke.yaml"
-BIN = Path(sys.executable).parent
-
-
-def clean_env() -> dict[str, str]:
-    """This process's environment without MLflow's variables: the CLI then uses the store in its cwd."""
-    return {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
-
-
-def lever_flow(cwd: Path, *args: str, timeout: float = 600):
-    """The CLI as a user runs it, in ``cwd``, on the default store there."""
-    return subprocess.run(
-        [str(BIN / "lever-flow"), *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=clean_env(),
-    )
-
-
-def client(cwd: Path) -> MlflowClient:
-    return MlflowClient(tracking_uri=f"sqlite:///{cwd / 'mlflow.db'}")
-
-
-def runs_of(cwd: Path):
-    c = client(cwd)
-    return [run for e in c.search_experiments() for run in c.search_runs([e.experiment_id])]
+from helpers import BIN, ROOT, SMOKE, assert_refused, clean_env, client, lever_flow, runs_of
 
 
 def stages_of(cwd: Path, run_id: str) -> dict:
@@ -419,6 +388,7 @@ def test_an_unsafe_limit_is_refused_by_a_dry_run_too(tmp_path, monkeypatch):
 
 DEPLOY = "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    needs: [a]\n"
 TRAIN = "name: x\nstages:\n  a: {kind: train}\n"
+EXPLAIN = DEPLOY + "  e:\n    kind: explain\n    needs: [d]\n"
 
 
 @pytest.mark.parametrize(
@@ -627,6 +597,45 @@ TRAIN = "name: x\nstages:\n  a: {kind: train}\n"
             ["d.hardware.max_step=0.3"],
             "hardware: max_step=0.3 rad is more than an XM430 can turn in one control period (4.8 rad/s",
         ),
+        # settings past what a user could mean: minutes of CPU for nothing, or a failure much later
+        (
+            EXPLAIN,
+            ["e.second_estimator.max_evals=1000000000"],
+            "max_evals: Input should be less than or equal",
+        ),
+        (EXPLAIN, ["e.second_estimator.background_samples=10000000"], "background_samples: Input should be"),
+        (
+            EXPLAIN,
+            ["e.torch_threads=100000"],
+            "stages.e.params.torch_threads: torch_threads=100000 is more than",
+        ),
+        (
+            TRAIN,
+            ["a.agent.torch_threads=200"],
+            "stages.a.params.agent.torch_threads: torch_threads=200 is more",
+        ),
+        (
+            TRAIN,
+            ["a.agent.buffer_size=99000000"],
+            "stages.a.params.agent.buffer_size: buffer_size=99,000,000",
+        ),
+        # names: the experiment's, a path component; and not an experiment lever-flow keeps
+        (
+            "name: ../../x\nstages:\n  a: {kind: train}\n",
+            [],
+            ":1: name: workflow name '../../x' must be letters",
+        ),
+        ("name: 'a\"b'\nstages:\n  a: {kind: train}\n", [], "workflow name 'a\"b' must be letters, digits"),
+        (
+            "name: deploys\nstages:\n  a: {kind: train}\n",
+            [],
+            "workflow name 'deploys' is an experiment lever-flow",
+        ),
+        (
+            DEPLOY,
+            ["d.emulator_reality=slippery"],
+            "emulator_reality: no reality profile 'slippery' (profiles:",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, content, overrides, message):
@@ -634,27 +643,6 @@ def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, content,
     # the tests above and tests/test_cli.py run the console script itself), on the default store in tmp_path
     assert_refused(tmp_path, monkeypatch, content, overrides, message, ["run"])
     assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
-
-
-def assert_refused(tmp_path, monkeypatch, content, overrides, message, command) -> None:
-    """``lever-flow COMMAND FILE -S ...`` on a workflow file holding ``content``, run in this process in
-    ``tmp_path`` (its default store): refused in one line holding ``message``, exit 2, nothing on stdout."""
-    from typer.testing import CliRunner
-
-    from lever_flow.cli import app
-
-    monkeypatch.chdir(tmp_path)
-    for name in [name for name in os.environ if name.startswith("MLFLOW_")]:
-        monkeypatch.delenv(name)
-    workflow = tmp_path / "bad.yaml"
-    workflow.write_text(content)
-    args = [command[0], str(workflow), *command[1:]]
-    for override in overrides:
-        args += ["-S", override]
-    result = CliRunner().invoke(app, args)
-    assert result.exit_code == 2, (result.exception, result.output)  # an uncaught error would be exit 1
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and message in lines[0] and result.stdout == "", result.output
 
 
 def test_an_empty_params_is_no_params_and_an_override_applies(tmp_path):

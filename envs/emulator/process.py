@@ -12,6 +12,7 @@ import threading
 
 from lever_flow.envs.hardware.errors import HardwareError
 from lever_flow.envs.hardware.robot import HardwareConfig
+from lever_flow.envs.reality import NOMINAL
 
 START_TIMEOUT = 60.0  # s for the emulator to load MuJoCo and open its ports
 
@@ -24,9 +25,16 @@ class EmulatorProcess:
     end of this process, however it ends (``--exit-with-parent``).
     """
 
-    def __init__(self, config: HardwareConfig, faults: tuple[str, ...] = (), late: float = 0.0) -> None:
+    def __init__(
+        self,
+        config: HardwareConfig,
+        faults: tuple[str, ...] = (),
+        late: float = 0.0,
+        reality: str = NOMINAL.name,
+    ) -> None:
         command = [sys.executable, "-m", "lever_flow.cli", "emulate", "--adc-zero", str(config.adc_zero)]
         command += ["--rad-per-count", repr(config.rad_per_count), "--late", repr(late), "--exit-with-parent"]
+        command += ["--reality", reality]
         for fault in faults:
             command += ["--fault", fault]
         self.process = subprocess.Popen(

@@ -16,7 +16,6 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 from lever_flow.envs.emulator import protocol2 as p2
 from lever_flow.envs.emulator.bus import Bus, Servo
@@ -26,6 +25,8 @@ from lever_flow.envs.hardware.robot import HardwareConfig
 from lever_flow.envs.kinematics import heading_to
 from lever_flow.envs.mujoco_sim import MuJoCoSim
 from lever_flow.envs.params import GRIPPER_CLOSED, GRIPPER_OPEN, HOME
+from lever_flow.envs.reality import NOMINAL, RealityProfile
+from lever_flow.envs.task import TaskConfig
 
 FAULT_KINDS = ("lever-silent", "lever-rail", "servo-error", "servo-silent")
 PARENT_CHECK_PERIOD = 0.2  # s between checks that the parent still lives (exit_with_parent)
@@ -82,15 +83,21 @@ class Emulator:
         log=print,
         late: float = 0.0,
         exit_with_parent: bool = False,
+        reality: RealityProfile = NOMINAL,
+        control_period: float = TaskConfig.control_period,
     ) -> None:
         config = config or HardwareConfig()
+        # another arm than the model (envs/reality.py): its physics in MuJoCo, its latency on the bus port,
+        # its lever sensor's error in the readings; whole steps late are whole control periods
+        self.reality, self._rng = reality, np.random.default_rng()
+        self._goal_delay = reality.action_delay_steps * control_period
         self.config, self.faults, self.log = config, list(faults), log
         # the deploy that started it: when it dies (kill -9), its emulator must not serve on as an orphan
         self.parent = os.getppid() if exit_with_parent else None
         if not 0 <= late < 60:  # also refuses nan
             raise ValueError(f"late={late} must be at least 0 and under 60 s")
         self.late = late  # s it answers nothing after opening its ports, as an emulator on a busy machine
-        self.sim = MuJoCoSim()
+        self.sim = MuJoCoSim(reality=reality)
         x, y = config.lever_position
         heading = heading_to((x, y))
         self.sim.reset(np.array([x, y, 0.0]), heading, 0.0, np.array([heading, *HOME[1:]]), GRIPPER_OPEN)
@@ -107,6 +114,9 @@ class Emulator:
         self._torque_seen = {servo_id: False for servo_id in self.servos}
         self._lever_silent = False
         self._lever_rail = False  # the potentiometer's wiper lost contact: the ADC reads the supply rail
+        self._replies: list[tuple[float, bytes]] = []  # status packets held in the U2D2, with when they go
+        self._goals: list[tuple[float, np.ndarray]] = []  # actuator targets, with when they were set
+        self._held = self.sim.data.ctrl[:5].copy()  # the targets the servos hold
         self._running = True
 
     # --- physics ----------------------------------------------------------------------------------
@@ -120,23 +130,39 @@ class Emulator:
         for servo, position, velocity in zip(self.servos.values(), *self._servo_angles()):
             servo.measure(position, velocity)
 
-    def _drive(self) -> None:
-        """Goal positions of servos with torque on become actuator targets."""
-        ctrl = self.sim.data.ctrl
+    def _targets(self, now: float) -> np.ndarray:
+        """The actuator targets: goal positions of servos with torque on (a servo without holds its last),
+        as they were the profile's whole steps ago."""
+        targets = self._held = self._held.copy()
         servos = list(self.servos.values())
         for i, servo in enumerate(servos[:4]):
             if servo.torque:
-                ctrl[i] = servo.goal
+                targets[i] = servo.goal
         if servos[4].torque:
-            ctrl[4] = np.clip(xm430.servo_to_finger(servos[4].goal), GRIPPER_CLOSED, GRIPPER_OPEN)
+            targets[4] = np.clip(xm430.servo_to_finger(servos[4].goal), GRIPPER_CLOSED, GRIPPER_OPEN)
+        if not self._goal_delay:
+            return targets
+        self._goals.append((now, targets))
+        while len(self._goals) > 1 and self._goals[1][0] <= now - self._goal_delay:
+            self._goals.pop(0)
+        return self._goals[0][1]
 
     # --- the two ports ----------------------------------------------------------------------------
     def _on_bus_bytes(self, data: bytes) -> None:
         for packet in self._decoder.feed(data):
             reply = self.bus.handle(packet)
-            if reply:
+            if reply and self.reality.command_latency:  # the U2D2's FTDI holds it for its latency timer
+                due = time.monotonic() + self.reality.command_delay(self._rng)
+                if self._replies:  # in the order they were sent
+                    due = max(due, self._replies[-1][0])
+                self._replies.append((due, reply))
+            elif reply:
                 _send(self._dxl, reply)
         self._report_torque()
+
+    def _send_due_replies(self, now: float) -> None:
+        while self._replies and self._replies[0][0] <= now:
+            _send(self._dxl, self._replies.pop(0)[1])
 
     def _on_lever_bytes(self, data: bytes) -> None:
         if self._lever_silent:
@@ -158,11 +184,8 @@ class Emulator:
         if self._lever_silent:
             return
         c = self.config
-        adc = (
-            ADC_MAX
-            if self._lever_rail
-            else angle_to_adc(self.sim.state().lever_angle, c.adc_zero, c.rad_per_count)
-        )
+        signal = self.reality.lever_signal(self.sim.state().lever_angle, self._rng)
+        adc = ADC_MAX if self._lever_rail else angle_to_adc(signal, c.adc_zero, c.rad_per_count)
         _send(self._lever, f"L,{int(now * 1000) % 2**32},{adc}\r\n".encode())
 
     def _report_torque(self) -> None:
@@ -205,7 +228,8 @@ class Emulator:
         next_line = next_parent_check = start
         while self._running:
             now = time.monotonic()
-            wait = max(0.0, min(next_line, start + simulated + dt) - now)
+            due = min(next_line, start + simulated + dt, *(when for when, _ in self._replies[:1]))
+            wait = max(0.0, due - now)
             readable, _, _ = select.select([self._dxl, self._lever], [], [], wait)
             for fd in readable:
                 try:
@@ -214,10 +238,10 @@ class Emulator:
                     continue
                 (self._on_bus_bytes if fd == self._dxl else self._on_lever_bytes)(data)
             now = time.monotonic()
+            self._send_due_replies(now)
             steps = 0
             while start + simulated + dt <= now and steps < 50:  # catch up, but never spiral
-                self._drive()
-                mujoco.mj_step(self.sim.model, self.sim.data)
+                self.sim.substep(self._targets(start + simulated))
                 simulated += dt
                 steps += 1
             if steps:

@@ -81,9 +81,15 @@ class Agent:
         """Raw (observation, goal) -> action, deterministic; shares its weights with training."""
         return GoalPolicy(self.observation_normalizer, self.goal_normalizer, self.loss.actor_network.module)
 
+    @property
+    def history_size(self) -> int:
+        """Entries of the observation that are the policy's memory (agent/history.py), not the env's."""
+        return self.config.previous_actions * self.action_size
+
     def state_policy(self) -> StatePolicy:
-        """The policy artefact: 20-dim state -> 4-dim action, an independent copy."""
-        return StatePolicy(copy.deepcopy(self.policy), self.observation_size).eval()
+        """The policy artefact: 20-dim state (and its memory) -> 4-dim action, an independent copy."""
+        own = self.observation_size - self.history_size
+        return StatePolicy(copy.deepcopy(self.policy), own, self.goal_size, self.history_size).eval()
 
     def normalize(self, batch: TensorDictBase) -> TensorDictBase:
         for prefix in ((), ("next",)):

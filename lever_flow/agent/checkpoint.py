@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from lever_flow.agent import history
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.networks import StatePolicy, make_state_policy
@@ -108,10 +109,15 @@ def checkpoint_state(agent: Agent, include_replay: bool = False) -> dict:
             "python": random.getstate(),  # a tuple of ints: plain
         },
     }
-    if include_replay and agent.replay is not None:
-        state["replay"] = agent.replay.episodes().to_dict()
-    if include_replay and agent.upstream_replay is not None:
-        state["upstream_replay"] = agent.upstream_replay.episodes().to_dict()
+    # a loaded agent that trained no further holds its replays as loaded, not yet in replay buffers
+    own = agent.replay.episodes() if agent.replay is not None else agent.saved_episodes
+    upstream = (
+        agent.upstream_replay.episodes() if agent.upstream_replay is not None else agent.upstream_episodes
+    )
+    if include_replay and own is not None:
+        state["replay"] = own.to_dict()
+    if include_replay and upstream is not None:
+        state["upstream_replay"] = upstream.to_dict()
     return state
 
 
@@ -149,15 +155,45 @@ def save_checkpoint(agent: Agent, path: str | Path, include_replay: bool = False
 def load_agent(path: str | Path, config: AgentConfig | None = None) -> Agent:
     """The agent a checkpoint saved, to train on: it resumes the random generators of the process too."""
     state = read_checkpoint(path)
-    agent = Agent(config or _saved_config(state), *state["sizes"])
+    agent = Agent(config or _saved_config(state, path), *_saved_sizes(state, path))
     restore(agent, state)
     return agent
 
 
-def _saved_config(state: dict) -> AgentConfig:
+def _saved_config(state: dict, path: str | Path = "the checkpoint") -> AgentConfig:
+    """The settings a checkpoint or policy file was saved with; a ``CheckpointError`` naming the file and
+    the setting if they are not settings lever-flow could have written (a damaged or tampered file)."""
+    config = state["config"]
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{path}: config is {type(config).__name__}, not the agent's settings")
     # a checkpoint saved before grasp_start_probability moved to the task's config still holds it
-    saved = {k: v for k, v in state["config"].items() if k in AGENT_SETTINGS}
-    return AgentConfig(**{**saved, "hidden_sizes": tuple(saved["hidden_sizes"])})
+    saved = {k: v for k, v in config.items() if k in AGENT_SETTINGS}
+    if not isinstance(saved.get("hidden_sizes"), (list, tuple)):
+        raise CheckpointError(
+            f"{path}: config.hidden_sizes={saved.get('hidden_sizes')!r} is not a list of sizes"
+        )
+    try:
+        return AgentConfig(**{**saved, "hidden_sizes": tuple(saved["hidden_sizes"])})
+    except (TypeError, ValueError) as error:  # AgentConfig names the setting and its value
+        raise CheckpointError(f"{path}: config: {str(error).splitlines()[0]}") from None
+
+
+SIZE_BOUNDS = (1_000, 100, 100, 10_000)  # at most: observation, goal and action entries, steps an episode
+
+
+def _saved_sizes(state: dict, path: str | Path) -> tuple[int, int, int, int]:
+    """(observation, goal, action, horizon) of a checkpoint or policy file, checked as ``_saved_config``."""
+    sizes = state["sizes"]
+    if not (
+        isinstance(sizes, (list, tuple))
+        and len(sizes) == len(SIZE_BOUNDS)
+        and all(type(size) is int and 1 <= size <= most for size, most in zip(sizes, SIZE_BOUNDS))
+    ):
+        raise CheckpointError(
+            f"{path}: sizes={sizes!r}: expected (observation, goal, action, horizon), whole numbers from 1 "
+            f"to {SIZE_BOUNDS}"
+        )
+    return tuple(sizes)
 
 
 def save_policy(agent: Agent, path: str | Path) -> None:
@@ -176,12 +212,12 @@ def load_policy(path: str | Path) -> StatePolicy:
     state = read_checkpoint(path, keys=("config", "sizes"))
     whole = "policy" not in state
     _require(path, state, CHECKPOINT_KEYS if whole else POLICY_KEYS)
-    config = _saved_config(state)
+    config, sizes = _saved_config(state, path), _saved_sizes(state, path)
     with torch.random.fork_rng(devices=[]):
         if whole:
-            agent = Agent(config, *state["sizes"])
+            agent = Agent(config, *sizes)
         else:
-            observation_size, goal_size, action_size, _ = state["sizes"]
+            observation_size, goal_size, action_size, _ = sizes
             policy = make_state_policy(
                 observation_size,
                 goal_size,
@@ -189,9 +225,14 @@ def load_policy(path: str | Path) -> StatePolicy:
                 config.hidden_sizes,
                 config.norm_clip,
                 config.norm_eps,
+                config.previous_actions * action_size,
             )
     if whole:
-        agent.load_networks(state)
+        try:
+            agent.load_networks(state)
+        except (RuntimeError, TypeError, KeyError, AttributeError) as error:
+            first = str(error).strip().splitlines()[0]
+            raise CheckpointError(f"{path}: its networks do not fit its settings ({first})") from None
         return agent.state_policy()
     try:
         policy.load_state_dict(state["policy"])
@@ -204,17 +245,30 @@ def load_policy(path: str | Path) -> StatePolicy:
 def fine_tune_agent(path: str | Path, config: AgentConfig) -> Agent:
     """A new agent that starts from a checkpoint's networks, targets and normalisers, with fresh
     optimisers at ``config``'s learning rates, an empty replay buffer and its own counters; with
-    ``config.upstream_replay_share`` it also draws on the checkpoint's replay."""
+    ``config.upstream_replay_share`` it also draws on the checkpoint's replay. With more
+    ``previous_actions`` than the checkpoint's, the new inputs start with zero weights: the fine-tune
+    starts from the very policy it was given."""
     state = read_checkpoint(path)
-    agent = Agent(config, *state["sizes"])
-    agent.load_networks(state)
+    saved = _saved_config(state, path).previous_actions
+    if config.previous_actions < saved:
+        raise ValueError(
+            f"{path}: previous_actions={config.previous_actions}: the checkpoint's policy reads its last "
+            f"{saved} actions; a fine-tune may add to its memory, not take from it"
+        )
+    observation_size, goal_size, action_size, horizon = _saved_sizes(state, path)
+    added = (config.previous_actions - saved) * action_size
+    agent = Agent(config, observation_size + added, goal_size, action_size, horizon)
+    agent.load_networks(history.with_inputs(state, observation_size, added) if added else state)
     if config.upstream_replay_share > 0:
         if "replay" not in state:
             raise ValueError(
                 f"{path}: upstream_replay_share={config.upstream_replay_share} needs a checkpoint "
                 "saved with its replay buffer, and this one has none"
             )
-        agent.upstream_episodes = episodes_from_plain(state["replay"])
+        episodes = episodes_from_plain(state["replay"])
+        if added:  # as the fine-tune's own observations read: with the actions taken before
+            episodes = history.episodes_with_actions(episodes, config.previous_actions, saved)
+        agent.upstream_episodes = episodes
     return agent
 
 

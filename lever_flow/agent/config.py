@@ -49,6 +49,9 @@ COUNT_BOUNDS = {
 }
 
 
+MAX_PREVIOUS_ACTIONS = 10  # 0.5 s of memory at 20 Hz
+
+
 @dataclass(frozen=True)
 class AgentConfig:
     """DDPG + HER hyperparameters and the training budget."""
@@ -90,6 +93,9 @@ class AgentConfig:
     td3_policy_noise: float = 0.2  # td3: std of the noise on the target action...
     td3_noise_clip: float = 0.5  # ...clipped to this
     td3_actor_delay: StrictInt = 2  # td3: one actor update per this many critic updates
+    # the policy's memory (agent/history.py): its last this many actions in its input, newest first, so a
+    # late action is observable; 0 keeps the paper's 20-dim state
+    previous_actions: StrictInt = 0
     seed: StrictInt = 0
     torch_threads: StrictInt = 2  # at most; with adapt_threads, fewer while other processes use the cores
     adapt_threads: bool = True  # lever_flow/threads.py: the same learning, a fair share of a shared CPU
@@ -120,6 +126,8 @@ class AgentConfig:
         for name in ("action_l2", "gripper_action_l2"):
             if not (getattr(self, name) >= 0.0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}={getattr(self, name)} must be finite and not negative")
+        if not 0 <= self.previous_actions <= MAX_PREVIOUS_ACTIONS:
+            raise ValueError(f"previous_actions={self.previous_actions} must be 0 to {MAX_PREVIOUS_ACTIONS}")
         if self.seed < 0:  # numpy and gymnasium take seeds in [0, 2**32)
             raise ValueError(f"seed={self.seed} must not be negative")
         if not 0.0 <= self.upstream_replay_share < 1.0:

@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.collectors import BaseCollector
 from tqdm import tqdm
 
+from lever_flow.agent import history
 from lever_flow.agent.agent import Agent, check_finite, make_agent, make_replay, reward_fn_of
 from lever_flow.agent.checkpoint import check_resumable
 from lever_flow.agent.collectors import build_collector
@@ -181,6 +182,7 @@ def train(
             return TrainResult(agent)
     torch.set_num_threads(config.torch_threads)
     fair = FairThreads(config.torch_threads) if config.adapt_threads else None
+    make_env = history.env_factory(make_env, config.previous_actions)  # what the policy remembers, observed
     test_envs = [make_env() for _ in range(config.test_episodes)]
     test_env = test_envs[0]  # also tells the agent the env's sizes and reward
     fresh = agent is None or agent.updates == 0

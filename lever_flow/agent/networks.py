@@ -66,14 +66,25 @@ class GoalPolicy(nn.Module):
 
 class StatePolicy(nn.Module):
     """The policy artefact: the 20-dim state (in docs/spec.md's order: 19 observation entries, then the goal)
-    -> the 4-dim action. Plain ``torch.nn.Module``, exportable with ``torch.export``, explainable by SHAP."""
+    -> the 4-dim action; with ``history_size``, the state followed by that many entries of what the policy
+    remembers (agent/history.py), which its actor reads after the observation. Plain ``torch.nn.Module``,
+    exportable with ``torch.export``, explainable by SHAP."""
 
-    def __init__(self, policy: GoalPolicy, observation_size: int):
+    def __init__(self, policy: GoalPolicy, observation_size: int, goal_size: int = 1, history_size: int = 0):
         super().__init__()
         self.policy, self.observation_size = policy, observation_size
+        self.goal_size, self.history_size = goal_size, history_size
+
+    @property
+    def input_size(self) -> int:
+        return self.observation_size + self.goal_size + self.history_size
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return self.policy(state[..., : self.observation_size], state[..., self.observation_size :])
+        observation, goal = state[..., : self.observation_size], state[..., self.observation_size :]
+        if self.history_size:
+            observation = torch.cat([observation, goal[..., self.goal_size :]], -1)
+            goal = goal[..., : self.goal_size]
+        return self.policy(observation, goal)
 
 
 def make_state_policy(
@@ -83,11 +94,13 @@ def make_state_policy(
     hidden: tuple[int, ...],
     norm_clip: float,
     norm_eps: float,
+    history_size: int = 0,
 ) -> StatePolicy:
-    """A fresh policy artefact of these sizes and settings (its weights drawn as a new actor's)."""
+    """A fresh policy artefact of these sizes and settings (its weights drawn as a new actor's);
+    ``observation_size`` counts the ``history_size`` entries the actor reads after the observation."""
     policy = GoalPolicy(
         Normalizer(observation_size, norm_clip, norm_eps),
         Normalizer(goal_size, norm_clip, norm_eps),
         Actor(observation_size, goal_size, action_size, hidden),
     )
-    return StatePolicy(policy, observation_size).eval()
+    return StatePolicy(policy, observation_size - history_size, goal_size, history_size).eval()

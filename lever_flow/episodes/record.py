@@ -130,7 +130,8 @@ def plain_json(value):
 def run_episode(
     env: LeverEnv, policy: torch.nn.Module, *, seed: int | None = None, options: dict | None = None
 ) -> EpisodeRecord:
-    """Run ``policy`` (20-dim state -> 4-dim action, e.g. ``StatePolicy``) for one whole episode."""
+    """Run ``policy`` (20-dim state -> 4-dim action, e.g. ``StatePolicy``) for one whole episode; a policy
+    with a ``history_size`` gets its last actions after the state, as it was trained."""
     import torch
 
     obs, info = env.reset(seed=seed, options=options)
@@ -144,10 +145,16 @@ def run_episode(
         lever_errors.append(info["lever_angle_error"])
 
     observe(obs, info)
+    remembered = np.zeros(getattr(policy, "history_size", 0), dtype=np.float32)  # its last actions
     done = False
     while not done:
         with torch.no_grad():
-            action = policy(torch.as_tensor(states[-1]).unsqueeze(0))[0].numpy()
+            given = np.concatenate([states[-1], remembered])
+            action = policy(torch.as_tensor(given).unsqueeze(0))[0].numpy()
+        if remembered.size:  # newest first, as it was trained (agent/history.py)
+            remembered = np.concatenate([np.clip(action, -1, 1), remembered[: -len(action)]]).astype(
+                np.float32
+            )
         obs, reward, terminated, truncated, info = env.step(action)
         actions.append(action.astype(np.float32))
         rewards.append(reward)

@@ -160,9 +160,16 @@ def run_workflow(
     code = tracking.code_version()
     outcomes: dict[str, StageOutcome] = {}
     hashes: dict[str, str] = {}
-    if resume_run_id is not None:
+    if only is not None:  # a stage run added to a workflow run that another command started: its record
+        parent = mlflow.get_run(resume_run_id)  # (status, error) stays as it is; nothing opens it
+    elif resume_run_id is not None:
+        if not owners.claim(resume_run_id):  # another command resumed it since the check above
+            raise WorkflowError(
+                f"workflow run {resume_run_id} is being resumed by another command "
+                f"({owners.owner(mlflow.get_run(resume_run_id))}): let it finish"
+            )
         parent = mlflow.start_run(run_id=resume_run_id)
-        mlflow.set_tags(owners.owner_tags())  # this process runs it now
+        mlflow.set_tags(owners.owner_tags())  # this process runs it now (on a tracking server: claim did not)
     else:
         parent = mlflow.start_run(
             experiment_id=experiment_id,
@@ -215,6 +222,7 @@ def run_workflow(
                     experiment_id=experiment_id,
                     run_name=name,
                     nested=True,
+                    parent_run_id=parent.info.run_id,
                     tags=tags,
                     log_system_metrics=cached is None,
                 ),
@@ -235,17 +243,18 @@ def run_workflow(
                 echo(f"{name}: done " + " ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
             mlflow.end_run()
             current = None
+        if resume_run_id is not None and only is None and ERROR_TAG in parent.data.tags:
+            mlflow.MlflowClient().delete_tag(parent.info.run_id, ERROR_TAG)  # resumed to its end: no error
         mlflow.end_run()
     except KeyboardInterrupt:
-        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, stopping.name())
-        _end_all(RunStatus.to_string(RunStatus.KILLED))
-        raise Interrupted(parent.info.run_id, current) from None
+        # the runs this process opened: the stage's, and the workflow run's unless it only added a stage
+        tracking.end_active_runs(RunStatus.to_string(RunStatus.KILLED), stopping.name())
+        raise Interrupted(parent.info.run_id, current, workflow_marked=only is None) from None
     except BaseException as error:
         line = error_line(error)
         if isinstance(error, OSError):  # a store or disk that is full, read-only...: which stage met it
             line = f"stage {current}: {line}" if current is not None else f"workflow {workflow.name}: {line}"
-        mlflow.MlflowClient().set_tag(parent.info.run_id, ERROR_TAG, line)
-        _end_all(RunStatus.to_string(RunStatus.FAILED))
+        tracking.end_active_runs(RunStatus.to_string(RunStatus.FAILED), line)
         if isinstance(error, (WorkflowError, OSError)):
             raise StageFailed(line, parent.info.run_id, current) from None
         raise
@@ -271,6 +280,49 @@ def _check_not_running(run) -> None:
     owners.end_orphans([run.info.experiment_id])
 
 
+def resumed_workflow(
+    file: LoadedWorkflow,
+    run_id: str,
+    overrides: tuple[str, ...] = (),
+    tracking_uri: str | None = None,
+    echo: Callable[[str], None] = print,
+) -> LoadedWorkflow:
+    """What ``--resume run_id`` runs: the workflow that run recorded (a sweep's seeds and grid point
+    included), with ``overrides``; ``file`` must be a file of the same workflow and stages. Where ``file``
+    says otherwise, the run keeps what it recorded, and ``echo`` says so."""
+    tracking.configure(tracking_uri, existing=True)
+    _workflow_run(run_id, file.workflow.name)
+    recorded = _logged_workflow(run_id, overrides)
+    if set(recorded.workflow.stages) != set(file.workflow.stages):
+        raise WorkflowError(
+            f"{file.path} has stages {', '.join(file.workflow.stages)}; workflow run {run_id} has "
+            f"{', '.join(recorded.workflow.stages)}: a resumed run keeps its stages (start a new run instead)"
+        )
+    differ = [
+        (key, now, before)
+        for name in file.workflow.order()
+        for key, before, now in _changed(recorded.stage_params(name), file.stage_params(name), name)
+    ]
+    if differ:
+        key, now, before = differ[0]
+        more = f" and {len(differ) - 1} more" if len(differ) > 1 else ""
+        echo(
+            f"resuming workflow run {run_id} with the parameters it recorded: {file.path} says {key}={now}"
+            f"{more}, the run keeps {key}={before}"
+        )
+    return recorded
+
+
+def _changed(before, now, prefix: str) -> list[tuple[str, str | None, str | None]]:
+    """(key, before, now) of each flat parameter that differs between two stages' parameters."""
+    old, new = tracking.flatten(_plain(before), prefix), tracking.flatten(_plain(now), prefix)
+    return [
+        (key, old.get(key), new.get(key))
+        for key in sorted(old.keys() | new.keys())
+        if old.get(key) != new.get(key)
+    ]
+
+
 def _check_unchanged(loaded: LoadedWorkflow, run_id: str, only: str | None) -> None:
     """Refuse parameters that differ from those workflow run ``run_id`` ran with, but in stage ``only``
     (the one stage run again): a resumed run keeps its parameters, and the stages it keeps theirs."""
@@ -283,19 +335,17 @@ def _check_unchanged(loaded: LoadedWorkflow, run_id: str, only: str | None) -> N
     for name in loaded.workflow.order():
         if name == only:
             continue
-        before = tracking.flatten(_plain(ran.stage_params(name)), name)
-        now = tracking.flatten(_plain(loaded.stage_params(name)), name)
-        changed = sorted(key for key in before.keys() | now.keys() if before.get(key) != now.get(key))
+        changed = _changed(ran.stage_params(name), loaded.stage_params(name), name)
         if not changed:
             continue
-        key = changed[0]
+        key, before, now = changed[0]
         if only is not None:
             raise WorkflowError(
-                f"{key}={now.get(key)}: stage {name!r} does not run again (only {only!r} does) and keeps "
-                f"workflow run {run_id}'s {key}={before.get(key)}; override only {only}.*"
+                f"{key}={now}: stage {name!r} does not run again (only {only!r} does) and keeps "
+                f"workflow run {run_id}'s {key}={before}; override only {only}.*"
             )
         raise WorkflowError(
-            f"{key}={now.get(key)}, but workflow run {run_id} ran with {key}={before.get(key)}: a resumed "
+            f"{key}={now}, but workflow run {run_id} ran with {key}={before}: a resumed "
             "run keeps its parameters (drop the override or edit, or start a new run without --resume)"
         )
 
@@ -339,8 +389,3 @@ def _logged_workflow(run_id: str, overrides: tuple[str, ...] = ()) -> LoadedWork
             raise WorkflowError(str(error).replace(str(path), shown)) from None
     loaded.path = Path(shown)
     return loaded
-
-
-def _end_all(status: str) -> None:
-    while mlflow.active_run() is not None:
-        mlflow.end_run(status=status)

@@ -26,11 +26,12 @@ class StageFailed(WorkflowError):
 
 
 class Interrupted(KeyboardInterrupt):
-    """Ctrl-C, with the workflow run (marked KILLED) and the stage it stopped."""
+    """Ctrl-C, with the workflow run and the stage it stopped; ``workflow_marked``: the workflow run was
+    marked KILLED too (not when the command only added a stage run to it)."""
 
-    def __init__(self, run_id: str, stage: str | None):
+    def __init__(self, run_id: str, stage: str | None, workflow_marked: bool = True):
         super().__init__()
-        self.run_id, self.stage = run_id, stage
+        self.run_id, self.stage, self.workflow_marked = run_id, stage, workflow_marked
 
 
 def error_line(error: BaseException) -> str:

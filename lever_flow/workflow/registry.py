@@ -75,12 +75,22 @@ def policy_file(model_uri: str, workdir: str) -> Path | None:
     return path if path.is_file() else None
 
 
+def download_failure(error: Exception) -> str:
+    """MLflow's download error in one line: the first file that failed and why (its own message lists them
+    below a heading that names only the folder)."""
+    lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
+    for heading, reason in zip(lines, lines[1:]):
+        if heading.startswith("#####"):  # "##### File extra_files/policy.pt #####"
+            return f"{heading.strip('# ').removeprefix('File ')}: {reason}"
+    return lines[0] if lines else type(error).__name__
+
+
 def load_registered_policy(model_uri: str, workdir: str) -> StatePolicy:
     """The policy of the model ``model_uri`` (as ``source_run`` takes it), from the policy file it carries."""
     try:
         path = policy_file(model_uri, workdir)
     except mlflow.exceptions.MlflowException as error:
-        raise WorkflowError(f"{model_uri}: {str(error).strip().splitlines()[0]}") from None
+        raise WorkflowError(f"{model_uri}: {download_failure(error)}") from None
     if path is None:
         raise WorkflowError(
             f"{model_uri}: no {artefacts.POLICY_IN_MODEL} (a model logged before lever-flow kept it)"

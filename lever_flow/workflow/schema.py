@@ -6,6 +6,7 @@ A stage's parameters are validated against the same config objects the code runs
 
 from __future__ import annotations
 
+import os
 import re
 from typing import Annotated, Any, Literal
 
@@ -20,10 +21,20 @@ from pydantic import (
     model_validator,
 )
 
+from lever_flow import store
 from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
 from lever_flow.envs import BACKENDS, check_randomization
 from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.task import PAPER_TEST_EPISODES, TaskConfig, sample_episode, validate_lever_position
+from lever_flow.envs.reality import NOMINAL
+from lever_flow.envs.reality import profile as reality_profile
+from lever_flow.envs.task import (
+    ACTION_SIZE,
+    OBSERVATION_SIZE,
+    PAPER_TEST_EPISODES,
+    TaskConfig,
+    sample_episode,
+    validate_lever_position,
+)
 from lever_flow.explain.config import Masker
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.errors import KeyedValueError
@@ -105,6 +116,21 @@ class TrainParams(BaseModel):
         _check_randomisation(self.backend, self.task)
         return self
 
+    @field_validator("agent")
+    @classmethod
+    def _fits_the_machine(cls, agent: AgentConfig) -> AgentConfig:
+        _check_threads(agent.torch_threads, ("torch_threads",))
+        # the replay's storage is allocated whole: observation and next observation, goals, action, flags
+        row = 4 * (2 * (OBSERVATION_SIZE + agent.previous_actions * ACTION_SIZE) + 4 + ACTION_SIZE + 3)
+        needed, memory = agent.buffer_size * row, _memory_bytes()
+        if memory and needed > memory / 2:
+            raise KeyedValueError(
+                ("buffer_size",),
+                f"buffer_size={agent.buffer_size:,} transitions take {needed / 2**30:.1f} GiB, more than "
+                f"half of this machine's {memory / 2**30:.1f} GiB",
+            )
+        return agent
+
 
 class DeployParams(BaseModel):
     """A ``deploy`` stage: the upstream train stage's policy on the real arm, or on its emulator."""
@@ -118,6 +144,13 @@ class DeployParams(BaseModel):
     hardware: HardwareConfig = HardwareConfig()
     # faults the emulator injects (`lever-flow emulate --fault`), to see what a deploy does with them
     emulator_faults: list[str] = []
+    # the arm the emulator is (envs/reality.py): another than the model the policy was trained on
+    emulator_reality: str = NOMINAL.name
+
+    @field_validator("emulator_reality")
+    @classmethod
+    def _reality(cls, name: str) -> str:
+        return reality_profile(name).name
 
     @field_validator("emulator_faults")
     @classmethod
@@ -165,8 +198,10 @@ class SecondEstimatorParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     masker: Masker = "independent"
-    max_evals: Annotated[StrictInt, Field(ge=50)] = 500  # model evaluations per explained step
-    background_samples: Annotated[StrictInt, Field(ge=1)] = 100  # background rows each evaluation averages
+    # model evaluations per explained step; background rows each evaluation averages (the bounds: 40 and
+    # 100 times the defaults, minutes of CPU where the defaults take seconds)
+    max_evals: Annotated[StrictInt, Field(ge=50, le=20_000)] = 500
+    background_samples: Annotated[StrictInt, Field(ge=1, le=10_000)] = 100
     seed: Annotated[StrictInt, Field(ge=0)] = 0  # numpy's seeds are not negative
 
 
@@ -177,10 +212,16 @@ class ExplainParams(BaseModel):
     explained_episode: Annotated[StrictInt, Field(ge=0)] = 0  # the paper explained its first episode
     background_episodes: list[Annotated[StrictInt, Field(ge=0)]] | None = None  # None: all the other episodes
     second_estimator: SecondEstimatorParams = SecondEstimatorParams()
-    top_k: Annotated[StrictInt, Field(ge=1)] = 6  # features labelled in the force plots
+    top_k: Annotated[StrictInt, Field(ge=1, le=100)] = 6  # features labelled in the force plots
     # DeepExplainer runs one small backward pass per step and action: on a busy machine a second torch
     # thread mostly waits (benchmarks/explain_speed.py measures both)
     torch_threads: Annotated[StrictInt, Field(ge=1)] = 1
+
+    @field_validator("torch_threads")
+    @classmethod
+    def _at_most_the_cores(cls, threads: int) -> int:
+        _check_threads(threads, ())
+        return threads
 
     @model_validator(mode="after")
     def _background_is_not_explained(self) -> ExplainParams:
@@ -204,6 +245,21 @@ class Stage(BaseModel):
         return {} if params is None else params  # an empty ``params:`` in YAML
 
 
+def _check_threads(threads: int, key: tuple[str, ...]) -> None:
+    """More torch threads than cores only wait on each other (and 100,000 fail to start)."""
+    cores = os.cpu_count() or 1
+    if threads > cores:
+        raise KeyedValueError(key, f"torch_threads={threads} is more than this machine's {cores} cores")
+
+
+def _memory_bytes() -> int | None:
+    """This machine's physical memory (None where it cannot tell)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 NAME_LENGTH = 100
 STAGE_NAME = re.compile(r"[A-Za-z0-9_.-]+")
 
@@ -215,6 +271,18 @@ class Workflow(BaseModel):
     name: Annotated[str, Field(min_length=1, max_length=NAME_LENGTH)]
     description: Annotated[str, Field(max_length=5000)] = ""
     stages: Annotated[dict[str, Stage], Field(min_length=1)]
+
+    @field_validator("name")
+    @classmethod
+    def _experiment_name(cls, name: str) -> str:
+        if not store.EXPERIMENT_NAME.fullmatch(name):
+            raise ValueError(
+                f"workflow name {name[:40]!r} must be letters, digits, '-', '_' or '.', starting with a "
+                "letter or a digit"
+            )
+        if name in store.RESERVED_EXPERIMENTS:
+            raise ValueError(f"workflow name {name!r} is an experiment lever-flow keeps for its own runs")
+        return name
 
     @field_validator("stages")
     @classmethod

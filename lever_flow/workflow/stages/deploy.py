@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from mlflow.entities import RunStatus
 
-from lever_flow import owners, stopping, tracking
+from lever_flow import owners, stopping, store, tracking
 from lever_flow.agent.networks import StatePolicy
 from lever_flow.envs.emulator.process import EmulatorProcess
 from lever_flow.envs.hardware.errors import HardwareError
@@ -43,7 +43,9 @@ def deploy_policy(params: DeployParams, policy: StatePolicy, train_run_id: str) 
     records: list[EpisodeRecord] = []
     try:
         if params.emulate:
-            emulator = EmulatorProcess(hardware, faults=tuple(params.emulator_faults))
+            emulator = EmulatorProcess(
+                hardware, faults=tuple(params.emulator_faults), reality=params.emulator_reality
+            )
             hardware = emulator.config
         env = hardware_env(
             hardware, params.task, emulated=params.emulate, say=lambda line: print(line, flush=True)
@@ -79,7 +81,6 @@ def deploy_policy(params: DeployParams, policy: StatePolicy, train_run_id: str) 
 
 
 DEPLOY_DATASET = "deployed episodes"  # the MLflow dataset of what a deploy ran
-DEPLOYS = "deploys"  # the experiment of deploys run outside any workflow (``lever-flow deploy MODEL_URI``)
 
 
 def deploy_model(model_uri: str, params: DeployParams) -> tuple[str, dict[str, float]]:
@@ -90,7 +91,7 @@ def deploy_model(model_uri: str, params: DeployParams) -> tuple[str, dict[str, f
     with tempfile.TemporaryDirectory() as workdir:
         policy = registry.load_registered_policy(model_uri, workdir)
     experiment = tracking.experiment_id(
-        DEPLOYS, "policies from the Model Registry on the arm or its emulator"
+        store.DEPLOYS_EXPERIMENT, "policies from the Model Registry on the arm or its emulator"
     )
     tags = {
         **owners.owner_tags(),
@@ -103,12 +104,10 @@ def deploy_model(model_uri: str, params: DeployParams) -> tuple[str, dict[str, f
         mlflow.log_params(tracking.flatten(params.model_dump(mode="json"), "deploy"))
         metrics = deploy_policy(params, policy, train_run)
     except KeyboardInterrupt:
-        mlflow.set_tag(tracking.ERROR_TAG, stopping.name())
-        mlflow.end_run(RunStatus.to_string(RunStatus.KILLED))
+        tracking.end_active_runs(RunStatus.to_string(RunStatus.KILLED), stopping.name())
         raise
     except BaseException as error:
-        mlflow.set_tag(tracking.ERROR_TAG, error_line(error))
-        mlflow.end_run(RunStatus.to_string(RunStatus.FAILED))
+        tracking.end_active_runs(RunStatus.to_string(RunStatus.FAILED), error_line(error))
         raise
     mlflow.end_run()
     return run.info.run_id, metrics

@@ -41,7 +41,13 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
     if train_run is None:
         raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
     with tempfile.TemporaryDirectory() as workdir:
-        policy = explain.explainable(logged_policy(train_run, workdir))
+        logged = logged_policy(train_run, workdir)
+        if logged.history_size:  # issue #32 point 5: SHAP grouped over the memory's lags
+            raise WorkflowError(
+                f"the policy of train run {train_run} remembers its last actions (previous_actions): the "
+                "explain stage explains policies of the 20-dim state only, so far"
+            )
+        policy = explain.explainable(logged)
         background = np.concatenate([records[i].states[:-1] for i in background_episodes])
         states = records[params.explained_episode].states[:-1]  # the states the policy acted on
         # with params.torch_threads (the engine sets them: KINDS["explain"].threads_key)

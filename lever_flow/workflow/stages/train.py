@@ -27,7 +27,7 @@ from lever_flow.agent.checkpoint import (
 from lever_flow.agent.loop import EpochMetrics, held_out_seeds, train
 from lever_flow.agent.networks import StatePolicy
 from lever_flow.envs import env_class
-from lever_flow.envs.task import ACTION_SIZE, PAPER_TEST_EPISODES, STATE_SIZE
+from lever_flow.envs.task import ACTION_SIZE, PAPER_TEST_EPISODES
 from lever_flow.episodes.demonstrations import Demonstrations
 from lever_flow.episodes.record import run_episode, run_episodes, summary
 from lever_flow.episodes.review import episodes_dataset, log_episodes
@@ -184,10 +184,12 @@ def interrupted_attempt() -> str | None:
     return None
 
 
-POLICY_SIGNATURE = ModelSignature(
-    inputs=Schema([TensorSpec(np.dtype(np.float32), (-1, STATE_SIZE), "state")]),
-    outputs=Schema([TensorSpec(np.dtype(np.float32), (-1, ACTION_SIZE), "action")]),
-)
+def policy_signature(input_size: int) -> ModelSignature:
+    """state[20] (followed by the policy's memory, if it has one) -> action[4]."""
+    return ModelSignature(
+        inputs=Schema([TensorSpec(np.dtype(np.float32), (-1, input_size), "state")]),
+        outputs=Schema([TensorSpec(np.dtype(np.float32), (-1, ACTION_SIZE), "action")]),
+    )
 
 
 def log_policy(agent: Agent) -> mlflow.models.model.ModelInfo:
@@ -197,11 +199,12 @@ def log_policy(agent: Agent) -> mlflow.models.model.ModelInfo:
     with tempfile.TemporaryDirectory() as workdir:
         policy_file = Path(workdir) / artefacts.POLICY_FILE
         save_policy(agent, policy_file)
+        policy = agent.state_policy()
         return mlflow.pytorch.log_model(
-            agent.state_policy(),
+            policy,
             name=artefacts.POLICY_MODEL,
-            signature=POLICY_SIGNATURE,
-            input_example=torch.zeros(2, STATE_SIZE),
+            signature=policy_signature(policy.input_size),
+            input_example=torch.zeros(2, policy.input_size),
             pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
             extra_files=[str(policy_file)],
         )
@@ -212,8 +215,12 @@ def logged_policy(run_id: str, workdir: str) -> StatePolicy:
     policy file, the policy of its checkpoint. One line naming the run if neither is there or loads."""
     try:
         path = registry.policy_file(f"runs:/{run_id}/{artefacts.POLICY_MODEL}", workdir)
-    except mlflow.exceptions.MlflowException:  # no model at all
-        path = None
+    except mlflow.exceptions.MlflowException as error:
+        if "#####" in str(error):  # the model is there, but a file of it failed to download: say which
+            raise WorkflowError(
+                f"the policy of train run {run_id}: {registry.download_failure(error)}"
+            ) from None
+        path = None  # no model at all
     if path is None:
         try:
             path = mlflow.artifacts.download_artifacts(
