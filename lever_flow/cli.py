@@ -452,6 +452,47 @@ def deploy(
 
 
 @app.command()
+def measure(
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            "-S",
+            help="A deploy parameter: deploy.key.path=value, e.g. deploy.emulate=false for the real arm, "
+            "deploy.emulator_reality=worn for another emulated arm.",
+        ),
+    ] = None,
+    tracking_uri: Annotated[str | None, typer.Option(help="MLflow tracking URI.")] = None,
+) -> None:
+    """Measure the arm a deploy would run on: a state read's round trip and each joint's answer to a small
+    step (walked home first, torque off after), fitted to the model; logs both with a plot, and names the
+    nearest reality profile (docs/hardware.md says what to do about it)."""
+    from lever_flow import tracking
+    from lever_flow.workflow.errors import WorkflowError
+    from lever_flow.workflow.loader import load_stage_params
+
+    try:
+        params = load_stage_params("deploy", tuple(set_ or ()), "lever-flow measure")
+    except WorkflowError as error:
+        _fail(str(error))
+    tracking.configure(tracking_uri)  # an arm is measured before anything has run: a new store is fine
+    from lever_flow.measure import measure_arm_run  # MuJoCo: once the input is good
+
+    try:
+        report = measure_arm_run(params)
+    except WorkflowError as error:
+        _fail(str(error))
+    except KeyboardInterrupt:
+        typer.echo(f"{stopping.name()}: the measure run is marked KILLED, torque off", err=True)
+        raise typer.Exit(stopping.exit_code()) from None
+    typer.echo(f"latency {report.latency * 1000:.1f} ms (a state read's median round trip)")
+    for joint, scale in report.stiffness.items():
+        typer.echo(f"{joint} stiffness x{scale:.2f} of the model's")
+    typer.echo(f"nearest reality profile: {', '.join(report.nearest)} (docs/hardware.md)")
+    typer.echo(f"measure run {report.run_id}")
+
+
+@app.command()
 def relocate(tracking_uri: DefaultTrackingUri = None) -> None:
     """Point a SQLite store that was copied or moved with its folder at the artefacts beside it (its
     records name the folder it came from, and other commands refuse it until then)."""

@@ -17,7 +17,9 @@ ARTEFACT_FOLDER = "mlruns"  # beside the database: MLflow's own default
 # an experiment's name is also its artefact folder's: a path component, never "." or ".."
 EXPERIMENT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 DEPLOYS_EXPERIMENT = "deploys"  # of deploys run outside any workflow (``lever-flow deploy MODEL_URI``)
-RESERVED_EXPERIMENTS = (DEPLOYS_EXPERIMENT, "Default")  # not a workflow's: ours, and MLflow's own
+MEASUREMENTS_EXPERIMENT = "arm-measurements"  # of ``lever-flow measure``
+# not a workflow's: ours, and MLflow's own
+RESERVED_EXPERIMENTS = (DEPLOYS_EXPERIMENT, MEASUREMENTS_EXPERIMENT, "Default")
 # where MLflow's schema keeps an absolute artefact location: (table, column)
 LOCATION_COLUMNS = (
     ("experiments", "artifact_location"),

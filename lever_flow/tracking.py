@@ -38,6 +38,11 @@ METRIC_DEPLOY_SUCCESS = "deploy/success_rate"
 METRIC_DEPLOY_FINAL_ERROR = "deploy/final_error_mean"
 METRIC_DEPLOY_CONTROL_HZ = "deploy/control_hz"  # achieved control rate: 1 / mean step period
 METRIC_DEPLOY_WORST_PERIOD = "deploy/worst_period"  # s: the longest step period
+# `lever-flow measure`: the arm's state-read round trip (s), median and 90th percentile, and + "/<joint>" the
+# scale of the model's servo gains that answers a step as the joint did
+METRIC_ARM_LATENCY = "arm/latency"
+METRIC_ARM_LATENCY_P90 = "arm/latency_p90"
+METRIC_ARM_STIFFNESS = "arm/stiffness"
 METRIC_EXPLAIN_ADDITIVITY = "explain/additivity_error"  # DeepExplainer: max |sum(SHAP) + E[f] - f(x)|
 METRIC_EXPLAIN_AGREEMENT = "explain/rank_agreement"  # + "/<action>": Spearman, DeepExplainer vs second
 # what `lever-flow runs` shows of each stage run, where the run has it
@@ -68,6 +73,7 @@ VARIANT_KEY_TAG = tag("variant_key")  # hash of its resolved workflow and the co
 POLICY_VERSION_TAG = tag("policy_version")
 MODEL_URI_TAG = tag("model_uri")  # on a deploy run outside any workflow: the policy model it deployed
 TORCH_THREADS_TAG = tag("torch_threads")  # on each stage run that computes: the torch threads it ran with
+NEAREST_PROFILE_TAG = tag("nearest_profile")  # on a measure run: the reality profiles nearest the arm
 
 
 def end_active_runs(status: str, error: str) -> None:

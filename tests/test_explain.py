@@ -1,6 +1,7 @@
 """SHAP explanations: exact on policies with a known answer, additive on the real policy, and the explain
 stage end to end on a temporary MLflow store (a train run's checkpoint, a deploy run's episodes)."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from mlflow.entities import RunStatus
 from mlflow.tracking import MlflowClient
 
 from lever_flow import tracking
+from lever_flow.agent import history
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig
@@ -98,6 +100,31 @@ def test_the_explainable_policy_is_the_policy_and_its_attributions_add_up():
     with pytest.warns(UserWarning, match="unrecognized nn.Module"):
         raw = explain.deep_attributions(policy, background, explained)
     assert raw.additivity_error > 100 * deep.additivity_error
+
+
+def test_a_policy_with_memory_is_explained_by_physical_feature_and_its_grouped_values_still_add_up():
+    remembered = 2  # its last two actions after the state (agent/history.py)
+    torch.manual_seed(0)
+    config = AgentConfig(hidden_sizes=(64, 64), previous_actions=remembered)
+    memory = remembered * len(ACTION_NAMES)
+    agent = Agent(config, STATE_SIZE - 1 + memory, 1, 4, HORIZON)
+    inputs = _states(200) @ np.eye(STATE_SIZE, STATE_SIZE + memory, dtype=np.float32)
+    inputs[:, STATE_SIZE:] = np.random.default_rng(1).uniform(-1, 1, (200, memory))
+    observed = [*range(STATE_SIZE - 1), *range(STATE_SIZE, STATE_SIZE + memory)]  # the actor's observation
+    agent.observation_normalizer.update(torch.as_tensor(inputs[:, observed]))
+    agent.goal_normalizer.update(torch.as_tensor(inputs[:, [STATE_SIZE - 1]]))
+    policy = agent.state_policy()
+    model = explain.explainable(policy)
+    assert torch.allclose(model(torch.as_tensor(inputs)), policy(torch.as_tensor(inputs)), atol=1e-5)
+    names = history.input_names(STATE_NAMES, ACTION_NAMES, remembered)
+    deep = explain.deep_attributions(model, inputs[:40], inputs[100:110])
+    deep = dataclasses.replace(deep, feature_names=names)
+    grouped = explain.grouped(deep, history.input_groups(STATE_NAMES, ACTION_NAMES, remembered))
+    assert grouped.feature_names == (*STATE_NAMES, *(f"previous_{a}" for a in ACTION_NAMES))
+    assert deep.additivity_error < 1e-4 and grouped.additivity_error < 1e-4
+    lags = [names.index(f"gripper@t-{lag}") for lag in (1, 2)]
+    np.testing.assert_allclose(grouped.values[:, -1], deep.values[:, lags].sum(1))
+    np.testing.assert_array_equal(grouped.states[:, -1], deep.states[:, lags[0]])  # the newest lag
 
 
 def test_feature_correlation_marks_constant_features_and_finds_correlated_pairs():

@@ -124,11 +124,15 @@ def test_memory_past_its_bound_is_refused():
 REMEMBERING = (
     "name: remembering\nstages:\n"
     + PRETRAIN_STAGE.replace("batch_size: 16}", "batch_size: 16,\n              previous_actions: 2}")
-    + DEPLOY_STAGE
+    + DEPLOY_STAGE.replace("episodes: [", "episodes: [{start: grasp, lever_angle: -0.2, goal: 0.4}, ")
+    + "  explain:\n    kind: explain\n    needs: [deploy]\n    params: {second_estimator: {max_evals: 100}}\n"
 )
 
 
-def test_a_policy_with_memory_is_logged_wider_and_deploys_on_the_emulated_arm(tmp_path):
+def test_a_policy_with_memory_is_logged_wider_deploys_on_the_emulated_arm_and_is_explained_by_feature(
+    tmp_path,
+):
+    import json
     import os
     import subprocess
     import sys
@@ -151,3 +155,8 @@ def test_a_policy_with_memory_is_logged_wider_and_deploys_on_the_emulated_arm(tm
     )
     model = c.get_logged_model(runs["pretrain"].outputs.model_outputs[0].model_id)
     assert '"shape": [-1, 28]' in (Path(model.artifact_location) / "MLmodel").read_text()  # 20 + 2 x 4
+    assert runs["explain"].info.status == "FINISHED"
+    explained = {a.path for a in c.list_artifacts(runs["explain"].info.run_id, "explain")}
+    assert {"explain/shap_values.npz", "explain/shap_values_grouped.npz"} <= explained
+    checks = Path(c.download_artifacts(runs["explain"].info.run_id, "explain/checks.json", str(tmp_path)))
+    assert json.loads(checks.read_text())["grouped_additivity_error"]["deep"] < 1e-4

@@ -57,11 +57,11 @@ class HardwareSim:
         # only then turn to face the next lever (turning with the handle between the fingers pushes it
         # sideways, and the arm stalls against the lever)
         facing = self._state.positions[0]
-        self._move_to(np.array([facing, *HOME[1:]]), GRIPPER_OPEN, "home")
+        self.move_to(np.array([facing, *HOME[1:]]), GRIPPER_OPEN, "home")
         if abs(heading - facing) > START_POSE_TOLERANCE:
-            self._move_to(np.array([heading, *HOME[1:]]), GRIPPER_OPEN, "home facing the lever")
+            self.move_to(np.array([heading, *HOME[1:]]), GRIPPER_OPEN, "home facing the lever")
         self._place_lever(lever_position, lever_angle)
-        self._move_to(np.asarray(arm_joints, dtype=float), gripper, "the episode's start pose")
+        self.move_to(np.asarray(arm_joints, dtype=float), gripper, "the episode's start pose")
         self._tick = time.monotonic()
 
     def _wait_period(self) -> None:
@@ -73,7 +73,7 @@ class HardwareSim:
         else:
             self._tick = time.monotonic()
 
-    def _move_to(self, arm: np.ndarray, gripper: float, pose: str) -> None:
+    def move_to(self, arm: np.ndarray, gripper: float, pose: str) -> None:
         """Walk the arm to ``arm`` (called ``pose`` in errors) at ``reset_step`` per period (slowly, through
         the same safety limits)."""
         gripper_goal = xm430.finger_to_servo(gripper)

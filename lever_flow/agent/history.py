@@ -110,3 +110,22 @@ def with_inputs(state: dict, observation_size: int, added: int) -> dict:
             [statistics[key], torch.full((added,), value, dtype=statistics[key].dtype)]
         )
     return {**state, "loss": loss, "observation_normalizer": statistics}
+
+
+def input_names(state_names: tuple[str, ...], action_names: tuple[str, ...], count: int) -> tuple[str, ...]:
+    """The names of a policy's inputs, in ``policy_inputs``' order: the state's, then each remembered action
+    with its lag (``delta_joint2@t-1`` is the action taken one step before)."""
+    return (*state_names, *(f"{a}@t-{lag}" for lag in range(1, count + 1) for a in action_names))
+
+
+def input_groups(
+    state_names: tuple[str, ...], action_names: tuple[str, ...], count: int
+) -> dict[str, list[int]]:
+    """Each physical feature -> the inputs that carry it: a state entry alone, an action over all its lags
+    (``previous_delta_joint2``)."""
+    groups = {name: [i] for i, name in enumerate(state_names)}
+    for a, action in enumerate(action_names):
+        lags = [len(state_names) + lag * len(action_names) + a for lag in range(count)]
+        if lags:
+            groups[f"previous_{action}"] = lags
+    return groups

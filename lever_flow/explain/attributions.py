@@ -70,6 +70,21 @@ class Attributions:
         return cls(**{**arrays, **names, "estimator": str(arrays["estimator"])})
 
 
+def grouped(attributions: Attributions, groups: dict[str, list[int]]) -> Attributions:
+    """The same attributions summed within each group of inputs (a physical feature over its lags): still
+    adding up to the outputs; each group's input is its first (the newest lag)."""
+    indices = list(groups.values())
+    return Attributions(
+        values=np.stack([attributions.values[:, i].sum(1) for i in indices], 1),
+        expected=attributions.expected,
+        states=attributions.states[:, [i[0] for i in indices]],
+        outputs=attributions.outputs,
+        estimator=attributions.estimator,
+        feature_names=tuple(groups),
+        action_names=attributions.action_names,
+    )
+
+
 def explainable(policy: StatePolicy) -> nn.Sequential:
     """The same function as ``policy``, built only from modules DeepExplainer has DeepLIFT rules for.
 
@@ -86,11 +101,14 @@ def explainable(policy: StatePolicy) -> nn.Sequential:
     mean = torch.cat([observation.mean, goal.mean]).float()
     std = torch.cat([observation.std, goal.std]).float()
     size = mean.shape[0]
+    # the artefact's inputs (observation, goal, memory) in the actor's order (observation, memory, goal)
+    own, goals = policy.observation_size, policy.goal_size
+    reorder = torch.eye(size)[[*range(own), *range(own + goals, size), *range(own, own + goals)]]
     shifted = nn.Linear(size, 2 * size)  # [z + c, z - c] with z = (x - mean) / std
     clipped = nn.Linear(2 * size, size)  # relu(z + c) - relu(z - c) - c
     eye = torch.eye(size)
     with torch.no_grad():
-        shifted.weight.copy_(torch.cat([torch.diag(1 / std)] * 2))
+        shifted.weight.copy_(torch.cat([torch.diag(1 / std) @ reorder] * 2))
         shifted.bias.copy_(torch.cat([-mean / std + clip, -mean / std - clip]))
         clipped.weight.copy_(torch.cat([eye, -eye], 1))
         clipped.bias.fill_(-clip)

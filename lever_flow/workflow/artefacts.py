@@ -22,12 +22,19 @@ DEPLOY_EPISODES_DIR = "episodes"
 DEPLOY_EPISODES = f"{DEPLOY_EPISODES_DIR}/episodes.json"
 EMULATOR_LOG = "emulator.log"
 
+# a measure run (``lever-flow measure``): the round trips and step responses, their plot beside the model's
+ARM_MEASUREMENT = "arm/measurement.json"
+ARM_MEASUREMENT_PLOT = "arm/step_responses.png"
+
 # an explain stage's folder: DeepExplainer's attributions (handed downstream), the second estimator's, the
 # Rerun recording of the attributions, and which deploy run and episode were explained with the checks'
 # figures
 EXPLAIN_DIR = "explain"
 SHAP_VALUES = "shap_values.npz"
 SECOND_SHAP_VALUES = "shap_values_second.npz"
+# with a memory in the input (agent/history.py): the same, each physical feature summed over its lags
+GROUPED_SHAP_VALUES = "shap_values_grouped.npz"
+GROUPED_SECOND_SHAP_VALUES = "shap_values_second_grouped.npz"
 EXPLAIN_RECORDING = "attributions.rrd"
 EXPLAIN_CHECKS = "checks.json"
 

@@ -7,12 +7,15 @@ import csv
 import json
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import mlflow
 import numpy as np
 
 from lever_flow import tracking
+from lever_flow.agent import history
+from lever_flow.envs.task import ACTION_NAMES, ACTION_SIZE, STATE_NAMES
 from lever_flow.episodes.record import plain_json
 from lever_flow.episodes.review import load_episodes, recording_id
 from lever_flow.explain import attributions as explain
@@ -23,6 +26,8 @@ from lever_flow.workflow.artefacts import (
     EXPLAIN_CHECKS,
     EXPLAIN_DIR,
     EXPLAIN_RECORDING,
+    GROUPED_SECOND_SHAP_VALUES,
+    GROUPED_SHAP_VALUES,
     SECOND_SHAP_VALUES,
     SHAP_VALUES,
 )
@@ -42,14 +47,11 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
     with tempfile.TemporaryDirectory() as workdir:
         logged = logged_policy(train_run, workdir)
-        if logged.history_size:  # issue #32 point 5: SHAP grouped over the memory's lags
-            raise WorkflowError(
-                f"the policy of train run {train_run} remembers its last actions (previous_actions): the "
-                "explain stage explains policies of the 20-dim state only, so far"
-            )
         policy = explain.explainable(logged)
-        background = np.concatenate([records[i].states[:-1] for i in background_episodes])
-        states = records[params.explained_episode].states[:-1]  # the states the policy acted on
+        remembered = logged.history_size // ACTION_SIZE  # the last actions in its input (agent/history.py)
+        inputs = [history.policy_inputs(r.states, r.actions, remembered)[:-1] for r in records]
+        background = np.concatenate([inputs[i] for i in background_episodes])
+        states = inputs[params.explained_episode]  # what the policy acted on
         # with params.torch_threads (the engine sets them: KINDS["explain"].threads_key)
         deep, deep_seconds = _timed(explain.deep_attributions, policy, background, states)
         second, second_seconds = _timed(
@@ -59,6 +61,11 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
             states,
             **params.second_estimator.model_dump(),  # masker, max_evals, background_samples, seed
         )
+        names = history.input_names(STATE_NAMES, ACTION_NAMES, remembered)
+        deep, second = (replace(a, feature_names=names) for a in (deep, second))
+        # the force plots read by physical feature: each action over its lags summed (kept per lag too)
+        groups = history.input_groups(STATE_NAMES, ACTION_NAMES, remembered)
+        shown = [explain.grouped(a, groups) if remembered else a for a in (deep, second)]
         agreement = explain.rank_agreement(deep, second)
         correlation = explain.feature_correlation(background)
         checks = {
@@ -67,6 +74,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
             "explained_episode": params.explained_episode,
             "background_episodes": background_episodes,
             "additivity_error": {a.estimator: a.additivity_error for a in (deep, second)},
+            "grouped_additivity_error": {a.estimator: a.additivity_error for a in shown[: remembered and 2]},
             "rank_agreement": agreement,
             "correlated_pairs": explain.correlated_pairs(correlation, deep.feature_names),
             "constant_features": [n for n, r in zip(deep.feature_names, correlation) if np.isnan(r).all()],
@@ -74,10 +82,10 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         }
         out = Path(workdir) / EXPLAIN_DIR
         out.mkdir()
-        _write_outputs(out, params, deep, second, correlation)
+        _write_outputs(out, params, (deep, second), shown if remembered else None, correlation)
         (out / EXPLAIN_CHECKS).write_text(json.dumps(plain_json(checks), indent=2))
         episode = recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
-        save_recording(deep, out / EXPLAIN_RECORDING, episode)
+        save_recording(shown[0], out / EXPLAIN_RECORDING, episode)
         mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)  # all of it, once everything is written
     metrics = {tracking.METRIC_EXPLAIN_ADDITIVITY: deep.additivity_error}
     for action, values in agreement.items():
@@ -118,17 +126,24 @@ def _check_episodes(params: ExplainParams, run_id: str, count: int) -> list[int]
 def _write_outputs(
     out: Path,
     params: ExplainParams,
-    deep: explain.Attributions,
-    second: explain.Attributions,
+    per_input: tuple[explain.Attributions, explain.Attributions],
+    grouped: list[explain.Attributions] | None,
     correlation: np.ndarray,
 ) -> None:
+    """Both estimators' attributions per input, and grouped by physical feature where there are lags;
+    the plots of the grouped ones (or of the inputs, when each is a feature)."""
+    deep, second = per_input
     deep.save(out / SHAP_VALUES)
     second.save(out / SECOND_SHAP_VALUES)
+    if grouped is not None:
+        grouped[0].save(out / GROUPED_SHAP_VALUES)
+        grouped[1].save(out / GROUPED_SECOND_SHAP_VALUES)
+    shown_deep, shown_second = grouped or per_input
     for a, action in enumerate(deep.action_names):
-        explain_plots.force_over_time(deep, a, out / f"force_{action}.png", top_k=params.top_k)
-        explain_plots.force_html(deep, a, out / f"force_{action}.html")
-    explain_plots.importance_bars(deep, out / "importance.png")
-    explain_plots.importance_bars(second, out / "importance_second.png")
+        explain_plots.force_over_time(shown_deep, a, out / f"force_{action}.png", top_k=params.top_k)
+        explain_plots.force_html(shown_deep, a, out / f"force_{action}.html")
+    explain_plots.importance_bars(shown_deep, out / "importance.png")
+    explain_plots.importance_bars(shown_second, out / "importance_second.png")
     with open(out / "correlation.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["feature", *deep.feature_names])
