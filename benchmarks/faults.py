@@ -270,7 +270,7 @@ def killed(root: Path) -> Row:
 
 
 def refused(root: Path, case: str, workflow: str, *args: str) -> Row:
-    scratch = Scratch(root, case.split(":")[0].replace(" ", "-"), workflow)
+    scratch = Scratch(root, case.split(":")[0].replace(" ", "-").replace("/", "_"), workflow)  # one folder
     start = time.monotonic()
     result = scratch.run("run", str(scratch.workflow), *args, timeout=120)
     seconds = time.monotonic() - start
@@ -607,9 +607,10 @@ def main() -> None:
         start = time.monotonic()
         rows.append(cases[name](root))
         print(f"{name}: {time.monotonic() - start:.0f} s", file=sys.stderr, flush=True)
-    print(f"\n{'case':<38} {'exit':>4} {'RUNNING':>7} {'torque':>12} {'left':<6} what happened")
+    width = max(len(r.case) for r in rows)
+    print(f"\n{'case':<{width}} {'exit':>4} {'RUNNING':>7} {'torque':>12} {'left':<6} what happened")
     for r in rows:
-        print(f"{r.case:<38} {r.exit_code!s:>4} {r.running:>7} {r.torque:>12} {r.left:<6} {r.happened}")
+        print(f"{r.case:<{width}} {r.exit_code!s:>4} {r.running:>7} {r.torque:>12} {r.left:<6} {r.happened}")
     safe = sum(r.safe for r in rows)
     print(f"{safe} of {len(rows)} cases safe (0 RUNNING, torque off, nothing left behind); folders in {root}")
     print(
