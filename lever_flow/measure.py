@@ -11,13 +11,18 @@ from matplotlib.figure import Figure  # the object API: no pyplot state, no GUI 
 from mlflow.entities import RunStatus
 
 from lever_flow import owners, stopping, store, tracking
-from lever_flow.envs.emulator.process import EmulatorProcess
-from lever_flow.envs.hardware import measure
-from lever_flow.envs.hardware.errors import HardwareError
+from lever_flow.envs.hardware.measure import (
+    ArmMeasurement,
+    fitted_stiffness,
+    measure_arm,
+    model_response,
+    nearest_profiles,
+)
 from lever_flow.envs.hardware.sim import HardwareSim
 from lever_flow.workflow import artefacts
-from lever_flow.workflow.errors import WorkflowError, error_line
+from lever_flow.workflow.errors import error_line
 from lever_flow.workflow.schema import DeployParams
+from lever_flow.workflow.stages.deploy import arm_config, hardware_failure
 
 
 @dataclass(frozen=True)
@@ -37,42 +42,32 @@ def measure_arm_run(params: DeployParams) -> ArmReport:
     tags = {**owners.owner_tags(), tracking.tag("kind"): "measure"}
     run = mlflow.start_run(experiment_id=experiment, run_name="measure", tags=tags)
     try:
-        arm = params.model_dump(mode="json", include={"emulate", "emulator_reality", "hardware"})
+        arm = params.model_dump(
+            mode="json", include={"emulate", "emulator_reality", "emulator_faults", "hardware"}
+        )
         mlflow.log_params(tracking.flatten(arm))
-        measurement = _measure(params)
-        stiffness = measure.fitted_stiffness(measurement)
-        nearest = measure.nearest_profiles(measurement.latency, stiffness)
+        with arm_config(params) as hardware:
+            connected = HardwareSim(hardware, params.task.control_period, emulated=params.emulate)
+            try:
+                measurement = measure_arm(connected)
+            finally:
+                connected.close()  # torque off, however the measurement ends
+        stiffness = fitted_stiffness(measurement)
+        nearest = nearest_profiles(measurement.latency, stiffness)
         _log(measurement, stiffness, nearest)
     except KeyboardInterrupt:
         tracking.end_active_runs(RunStatus.to_string(RunStatus.KILLED), stopping.name())
         raise
     except BaseException as error:
         tracking.end_active_runs(RunStatus.to_string(RunStatus.FAILED), error_line(error))
-        if isinstance(error, HardwareError):
-            raise WorkflowError(f"measure: {error}") from None
+        if (failure := hardware_failure("measure", error)) is not None:
+            raise failure from None
         raise
     mlflow.end_run()
     return ArmReport(run.info.run_id, measurement.latency, stiffness, nearest)
 
 
-def _measure(params: DeployParams) -> measure.ArmMeasurement:
-    hardware, emulator = params.hardware, None
-    try:
-        if params.emulate:
-            emulator = EmulatorProcess(hardware, reality=params.emulator_reality)
-            hardware = emulator.config
-        arm = HardwareSim(hardware, params.task.control_period, emulated=params.emulate)
-        try:
-            return measure.measure_arm(arm)
-        finally:
-            arm.close()  # torque off, however the measurement ends
-    finally:
-        if emulator is not None:
-            emulator.stop()
-            mlflow.log_text(emulator.log(), artefacts.EMULATOR_LOG)
-
-
-def _log(measurement: measure.ArmMeasurement, stiffness: dict[str, float], nearest: list[str]) -> None:
+def _log(measurement: ArmMeasurement, stiffness: dict[str, float], nearest: list[str]) -> None:
     trips = measurement.round_trips
     mlflow.log_metrics(
         {
@@ -96,7 +91,7 @@ def _log(measurement: measure.ArmMeasurement, stiffness: dict[str, float], neare
     mlflow.log_figure(_figure(measurement, stiffness), artefacts.ARM_MEASUREMENT_PLOT)
 
 
-def _figure(measurement: measure.ArmMeasurement, stiffness: dict[str, float]) -> Figure:
+def _figure(measurement: ArmMeasurement, stiffness: dict[str, float]) -> Figure:
     """Each joint's step response beside the model's, nominal and fitted; the round trips' spread."""
     responses = measurement.responses
     figure = Figure(figsize=(4 * (len(responses) + 1), 3.2), layout="constrained")
@@ -106,9 +101,7 @@ def _figure(measurement: measure.ArmMeasurement, stiffness: dict[str, float]) ->
         fitted = stiffness[r.joint]
         for scale, style, label in ((1.0, ":", "model"), (fitted, "-", f"model, gains x{fitted:.2f}")):
             pose, lever = measurement.pose, measurement.lever_position
-            ax.plot(
-                times, measure.model_response(pose, lever, r.joint, r.step, scale, times), style, label=label
-            )
+            ax.plot(times, model_response(pose, lever, r.joint, r.step, scale, times), style, label=label)
         ax.plot(r.times, r.moved, ".", label="arm")
         ax.set(title=f"{r.joint}: step of {r.step:+.3f} rad", xlabel="s after the goal", ylabel="moved (rad)")
         ax.legend(fontsize="small")

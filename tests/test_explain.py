@@ -1,7 +1,6 @@
 """SHAP explanations: exact on policies with a known answer, additive on the real policy, and the explain
 stage end to end on a temporary MLflow store (a train run's checkpoint, a deploy run's episodes)."""
 
-import dataclasses
 import json
 import subprocess
 import sys
@@ -117,8 +116,7 @@ def test_a_policy_with_memory_is_explained_by_physical_feature_and_its_grouped_v
     model = explain.explainable(policy)
     assert torch.allclose(model(torch.as_tensor(inputs)), policy(torch.as_tensor(inputs)), atol=1e-5)
     names = history.input_names(STATE_NAMES, ACTION_NAMES, remembered)
-    deep = explain.deep_attributions(model, inputs[:40], inputs[100:110])
-    deep = dataclasses.replace(deep, feature_names=names)
+    deep = explain.deep_attributions(model, inputs[:40], inputs[100:110], names)
     grouped = explain.grouped(deep, history.input_groups(STATE_NAMES, ACTION_NAMES, remembered))
     assert grouped.feature_names == (*STATE_NAMES, *(f"previous_{a}" for a in ACTION_NAMES))
     assert deep.additivity_error < 1e-4 and grouped.additivity_error < 1e-4

@@ -132,13 +132,14 @@ REMEMBERING = (
 def test_a_policy_with_memory_is_logged_wider_deploys_on_the_emulated_arm_and_is_explained_by_feature(
     tmp_path,
 ):
-    import json
     import os
     import subprocess
     import sys
     from pathlib import Path
 
     from mlflow.tracking import MlflowClient
+
+    from lever_flow.explain.attributions import Attributions
 
     (tmp_path / "remembering.yaml").write_text(REMEMBERING)
     env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
@@ -158,5 +159,7 @@ def test_a_policy_with_memory_is_logged_wider_deploys_on_the_emulated_arm_and_is
     assert runs["explain"].info.status == "FINISHED"
     explained = {a.path for a in c.list_artifacts(runs["explain"].info.run_id, "explain")}
     assert {"explain/shap_values.npz", "explain/shap_values_grouped.npz"} <= explained
-    checks = Path(c.download_artifacts(runs["explain"].info.run_id, "explain/checks.json", str(tmp_path)))
-    assert json.loads(checks.read_text())["grouped_additivity_error"]["deep"] < 1e-4
+    grouped = c.download_artifacts(
+        runs["explain"].info.run_id, "explain/shap_values_grouped.npz", str(tmp_path)
+    )
+    assert Attributions.load(grouped).additivity_error < 1e-4

@@ -50,6 +50,9 @@ GRAPH = _imports()
                 "lever_flow.sweep",
                 "lever_flow.owners",
                 "lever_flow.stopping",
+                "lever_flow.store",
+                "lever_flow.threads",
+                "lever_flow.measure",
             ),
         ),
         (

@@ -15,11 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from lever_flow.envs.hardware import xm430
+from lever_flow.envs.hardware.errors import HardwareError
+from lever_flow.envs.hardware.robot import LOWER, UPPER
 from lever_flow.envs.hardware.sim import HardwareSim
 from lever_flow.envs.kinematics import heading_to
 from lever_flow.envs.mujoco_sim import MuJoCoSim
 from lever_flow.envs.params import ARM_JOINT_NAMES, GRIPPER_OPEN, HOME
-from lever_flow.envs.reality import ARM_SERVOS, FTDI_LATENCY_TIMER, PROFILES, RealityProfile
+from lever_flow.envs.reality import FTDI_LATENCY_TIMER, PROFILES, RealityProfile
 
 STEP = 0.06  # rad: well under the step limit, well over the play in the gears
 SETTLE = 1.0  # s of holding the pose before each step: the walk home has settled by then
@@ -67,7 +69,7 @@ def measure_arm(hardware: HardwareSim) -> ArmMeasurement:
         index = ARM_JOINT_NAMES.index(name)
         goals = np.array([*pose, gripper])
         _hold(hardware, goals, SETTLE)
-        goals[index] += STEP if pose[index] <= 0 else -STEP  # towards the middle of the joint's range
+        goals[index] += STEP if pose[index] <= (LOWER[index] + UPPER[index]) / 2 else -STEP  # inwards
         sent = robot.act(goals)
         start = time.monotonic()
         times, positions = [], []
@@ -78,6 +80,11 @@ def measure_arm(hardware: HardwareSim) -> ArmMeasurement:
         # reply old, and an arm still settling from the walk home has moved since
         moved = np.array(positions) - positions[0]
         step = float(sent[index] - pose[index])
+        if not abs(moved[-1]) >= abs(step) / 2:  # its shape would be noise: fit nothing to it
+            raise HardwareError(
+                f"{name} moved {moved[-1]:+.3f} rad of a {step:+.3f} rad step in {RESPONSE_TIME:g} s: is it "
+                "blocked, or its torque off?"
+            )
         responses.append(StepResponse(name, step, np.array(times), moved))
         hardware.move_to(pose, GRIPPER_OPEN, "home")
     x, y = hardware.config.lever_position
@@ -97,8 +104,8 @@ def model_response(pose: np.ndarray, lever_position, joint: str, step: float, st
     """How far ``joint`` of the MuJoCo model moves at ``times`` after a ``step`` from ``pose``, with its servo
     gains scaled by ``stiffness``."""
     index = ARM_JOINT_NAMES.index(joint)
-    scales = [1.0] * ARM_SERVOS
-    scales[index - 1] = float(stiffness)
+    scales = [1.0] * len(MEASURED_JOINTS)
+    scales[MEASURED_JOINTS.index(joint)] = float(stiffness)
     sim = MuJoCoSim(reality=RealityProfile("fit", "a stiffness tried", servo_stiffness=tuple(scales)))
     try:
         x, y = lever_position
@@ -138,9 +145,9 @@ def fitted_stiffness(measurement: ArmMeasurement) -> dict[str, float]:
 
 
 def _share(moved: np.ndarray) -> np.ndarray:
-    """A step response as a share of where it settled (the mean of its last fifth)."""
-    settled = float(np.mean(moved[-max(1, len(moved) // 5) :]))
-    return moved / settled if settled else moved
+    """A step response as a share of where it settled (the mean of its last fifth; ``measure_arm`` refuses
+    a joint that did not move)."""
+    return moved / float(np.mean(moved[-max(1, len(moved) // 5) :]))
 
 
 def profile_distance(profile: RealityProfile, latency: float, stiffness: dict[str, float]) -> float:

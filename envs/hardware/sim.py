@@ -77,7 +77,9 @@ class HardwareSim:
         """Walk the arm to ``arm`` (called ``pose`` in errors) at ``reset_step`` per period (slowly, through
         the same safety limits)."""
         gripper_goal = xm430.finger_to_servo(gripper)
-        start = time.monotonic()
+        # from where the arm is now, on a fresh schedule: whoever drove it last may have gone round this
+        self._state = self.robot.observe()
+        self._tick = start = time.monotonic()
         settled_at = None
         while True:
             error = arm - self._state.positions[:4]

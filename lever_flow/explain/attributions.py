@@ -49,6 +49,13 @@ class Attributions:
     feature_names: tuple[str, ...] = STATE_NAMES
     action_names: tuple[str, ...] = ACTION_NAMES
 
+    def __post_init__(self):
+        if self.values.shape[1:] != (len(self.feature_names), len(self.action_names)):
+            raise ValueError(
+                f"{self.values.shape[1]} features x {self.values.shape[2]} actions of attributions, "
+                f"{len(self.feature_names)} x {len(self.action_names)} names"
+            )
+
     @property
     def additivity_error(self) -> float:
         """max |sum of attributions + expected value - output| over steps and actions."""
@@ -121,8 +128,11 @@ def _outputs(model: nn.Module, states: np.ndarray) -> np.ndarray:
         return model(torch.as_tensor(states, dtype=torch.float32)).numpy().astype(np.float64)
 
 
-def deep_attributions(model: nn.Module, background: np.ndarray, states: np.ndarray) -> Attributions:
-    """DeepExplainer attributions of ``model`` (states -> actions) at ``states`` against ``background``."""
+def deep_attributions(
+    model: nn.Module, background: np.ndarray, states: np.ndarray, feature_names: tuple[str, ...] = STATE_NAMES
+) -> Attributions:
+    """DeepExplainer attributions of ``model`` (states -> actions) at ``states`` against ``background``;
+    ``feature_names``: of the states' entries."""
     explainer = shap.DeepExplainer(model, torch.as_tensor(background, dtype=torch.float32))
     values = explainer.shap_values(torch.as_tensor(states, dtype=torch.float32), check_additivity=False)
     return Attributions(
@@ -131,6 +141,7 @@ def deep_attributions(model: nn.Module, background: np.ndarray, states: np.ndarr
         states=np.asarray(states),
         outputs=_outputs(model, states).reshape(len(states), -1),
         estimator=DEEP,
+        feature_names=feature_names,
     )
 
 
@@ -142,6 +153,7 @@ def permutation_attributions(
     background_samples: int = 100,
     seed: int = 0,
     masker: Masker = "independent",
+    feature_names: tuple[str, ...] = STATE_NAMES,
 ) -> Attributions:
     """PermutationExplainer attributions on the same background (at most ``background_samples`` of its
     rows, drawn by shap): model-agnostic estimates from ``max_evals`` model evaluations per step, whose
@@ -165,6 +177,7 @@ def permutation_attributions(
         states=np.asarray(states),
         outputs=predict(states).reshape(len(states), -1),
         estimator=PERMUTATION if masker == "independent" else f"{PERMUTATION}-{masker}",
+        feature_names=feature_names,
     )
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
+from collections.abc import Iterator
 
 import mlflow
 import numpy as np
@@ -13,6 +15,7 @@ from lever_flow import owners, stopping, store, tracking
 from lever_flow.agent.networks import StatePolicy
 from lever_flow.envs.emulator.process import EmulatorProcess
 from lever_flow.envs.hardware.errors import HardwareError
+from lever_flow.envs.hardware.robot import HardwareConfig
 from lever_flow.envs.hardware.sim import hardware_env
 from lever_flow.envs.task import NonFiniteAction
 from lever_flow.episodes import review
@@ -37,37 +40,24 @@ def deploy_policy(params: DeployParams, policy: StatePolicy, train_run_id: str) 
     emulator inside the active MLflow run, log them under ``episodes/``, and say in the Model Registry
     which version ran. What a deploy stage and ``lever-flow deploy MODEL_URI`` both do."""
     mlflow.set_tag(tracking.tag("policy_from"), train_run_id)
-    hardware = params.hardware
-    episodes = [{"lever_position": hardware.lever_position, **options} for options in params.episodes]
-    emulator = None
+    episodes = [{"lever_position": params.hardware.lever_position, **options} for options in params.episodes]
     records: list[EpisodeRecord] = []
     try:
-        if params.emulate:
-            emulator = EmulatorProcess(
-                hardware, faults=tuple(params.emulator_faults), reality=params.emulator_reality
+        with arm_config(params) as hardware:
+            env = hardware_env(
+                hardware, params.task, emulated=params.emulate, say=lambda line: print(line, flush=True)
             )
-            hardware = emulator.config
-        env = hardware_env(
-            hardware, params.task, emulated=params.emulate, say=lambda line: print(line, flush=True)
-        )
-        try:
-            for options in episodes:
-                records.append(run_episode(env, policy, options=options))
-        finally:
-            env.close()
+            try:
+                for options in episodes:
+                    records.append(run_episode(env, policy, options=options))
+            finally:
+                env.close()
     except BaseException as error:
         if records:  # a fault or Ctrl-C part-way: the episodes the arm finished stay reviewable
             review.log_episodes(records, artefacts.DEPLOY_EPISODES_DIR)
-        if isinstance(error, (HardwareError, NonFiniteAction)):
-            # a failed torque-off is raised on the way out of the fault that led there: say both
-            cause = None if error.__suppress_context__ else error.__context__
-            also = f"{cause}; then " if isinstance(cause, (HardwareError, NonFiniteAction)) else ""
-            raise WorkflowError(f"deploy: {also}{error}") from None
+        if (failure := hardware_failure("deploy", error)) is not None:
+            raise failure from None
         raise
-    finally:
-        if emulator is not None:
-            emulator.stop()
-            mlflow.log_text(emulator.log(), artefacts.EMULATOR_LOG)
     summary = review.log_episodes(records, artefacts.DEPLOY_EPISODES_DIR)
     mlflow.log_input(review.episodes_dataset(records, DEPLOY_DATASET), context="evaluation")
     metrics = {
@@ -111,6 +101,33 @@ def deploy_model(model_uri: str, params: DeployParams) -> tuple[str, dict[str, f
         raise
     mlflow.end_run()
     return run.info.run_id, metrics
+
+
+@contextlib.contextmanager
+def arm_config(params: DeployParams) -> Iterator[HardwareConfig]:
+    """The hardware config of the arm ``params`` runs on: with ``emulate``, the ports of an emulator started
+    here (its faults, its reality), stopped after with what it said logged in the active run."""
+    if not params.emulate:
+        yield params.hardware
+        return
+    emulator = EmulatorProcess(
+        params.hardware, tuple(params.emulator_faults), reality=params.emulator_reality
+    )
+    try:
+        yield emulator.config
+    finally:
+        emulator.stop()
+        mlflow.log_text(emulator.log(), artefacts.EMULATOR_LOG)
+
+
+def hardware_failure(command: str, error: BaseException) -> WorkflowError | None:
+    """A fault of the arm, ``error``, as the one line ``command`` fails with, saying also the fault that led
+    to it when turning the torque off failed on the way out; None for any other error."""
+    if not isinstance(error, (HardwareError, NonFiniteAction)):
+        return None
+    cause = None if error.__suppress_context__ else error.__context__
+    also = f"{cause}; then " if isinstance(cause, (HardwareError, NonFiniteAction)) else ""
+    return WorkflowError(f"{command}: {also}{error}")
 
 
 def control_rate(records: list[EpisodeRecord]) -> dict[str, float]:

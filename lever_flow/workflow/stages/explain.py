@@ -7,7 +7,6 @@ import csv
 import json
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import mlflow
@@ -52,21 +51,21 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         inputs = [history.policy_inputs(r.states, r.actions, remembered)[:-1] for r in records]
         background = np.concatenate([inputs[i] for i in background_episodes])
         states = inputs[params.explained_episode]  # what the policy acted on
+        names = history.input_names(STATE_NAMES, ACTION_NAMES, remembered)
         # with params.torch_threads (the engine sets them: KINDS["explain"].threads_key)
-        deep, deep_seconds = _timed(explain.deep_attributions, policy, background, states)
+        deep, deep_seconds = _timed(explain.deep_attributions, policy, background, states, names)
         second, second_seconds = _timed(
             explain.permutation_attributions,
             policy,
             background,
             states,
             **params.second_estimator.model_dump(),  # masker, max_evals, background_samples, seed
+            feature_names=names,
         )
-        names = history.input_names(STATE_NAMES, ACTION_NAMES, remembered)
-        deep, second = (replace(a, feature_names=names) for a in (deep, second))
-        # the force plots read by physical feature: each action over its lags summed (kept per lag too)
-        groups = history.input_groups(STATE_NAMES, ACTION_NAMES, remembered)
-        shown = [explain.grouped(a, groups) if remembered else a for a in (deep, second)]
         agreement = explain.rank_agreement(deep, second)
+        # the plots read by physical feature, each action summed over its lags (the per-lag values kept)
+        groups = history.input_groups(STATE_NAMES, ACTION_NAMES, remembered)
+        grouped = [explain.grouped(a, groups) for a in (deep, second)] if remembered else None
         correlation = explain.feature_correlation(background)
         checks = {
             "deploy_run": deploy.run_id,
@@ -74,7 +73,6 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
             "explained_episode": params.explained_episode,
             "background_episodes": background_episodes,
             "additivity_error": {a.estimator: a.additivity_error for a in (deep, second)},
-            "grouped_additivity_error": {a.estimator: a.additivity_error for a in shown[: remembered and 2]},
             "rank_agreement": agreement,
             "correlated_pairs": explain.correlated_pairs(correlation, deep.feature_names),
             "constant_features": [n for n, r in zip(deep.feature_names, correlation) if np.isnan(r).all()],
@@ -82,10 +80,10 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
         }
         out = Path(workdir) / EXPLAIN_DIR
         out.mkdir()
-        _write_outputs(out, params, (deep, second), shown if remembered else None, correlation)
+        _write_outputs(out, params, (deep, second), grouped, correlation)
         (out / EXPLAIN_CHECKS).write_text(json.dumps(plain_json(checks), indent=2))
         episode = recording_id(deploy.run_id, DEPLOY_EPISODES_DIR, params.explained_episode)
-        save_recording(shown[0], out / EXPLAIN_RECORDING, episode)
+        save_recording((grouped or [deep])[0], out / EXPLAIN_RECORDING, episode)
         mlflow.log_artifacts(str(out), artifact_path=EXPLAIN_DIR)  # all of it, once everything is written
     metrics = {tracking.METRIC_EXPLAIN_ADDITIVITY: deep.additivity_error}
     for action, values in agreement.items():
