@@ -6,9 +6,9 @@ are removed however it ends.
 
 Python raises a signal handler's exception after whatever bytecode is running, and a library stopped halfway
 can wedge the cleanup: SQLAlchemy interrupted inside a write holds the store's lock, so the runs cannot be
-marked KILLED and the command hangs at exit; an import interrupted inside its module lock hangs it too. So a
-stop that lands inside such code is raised as soon as the main thread has left it (checked every 20 ms), and
-at the latest after 10 s. A second Ctrl-C stops at once."""
+marked KILLED and the command hangs at exit. So a stop that lands inside such a library is raised as soon as
+the main thread has left it (checked every 20 ms), and at the latest after 10 s. A second Ctrl-C stops at
+once."""
 
 from __future__ import annotations
 
@@ -22,11 +22,9 @@ from pathlib import Path
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _received = signal.SIGINT  # what a KeyboardInterrupt stands for when no handler saw a signal
-# code a KeyboardInterrupt must not cut through: the store's database layers (a write cut short keeps the
-# database locked), pybullet's client (cut short, it is collected half-built and prints a traceback) and the
-# import system (a module lock cut short stays held: MLflow's system-metrics thread, importing, then waits
-# for it forever, and ending the run waits for that thread)
-FRAGILE_MODULES = ("sqlalchemy", "sqlite3", "alembic", "pybullet_utils", "importlib")
+# libraries a KeyboardInterrupt must not cut through: the store's database layers (a write cut short keeps the
+# database locked) and pybullet's client (cut short, it is collected half-built and prints a traceback)
+FRAGILE_MODULES = ("sqlalchemy", "sqlite3", "alembic", "pybullet_utils")
 RETRY_S = 0.02  # how often a deferred stop looks again whether the main thread has left the fragile code
 LONGEST_DEFERRAL_S = 10.0  # a stop is raised after this long even inside fragile code: it must stop
 _stopped_at: float | None = None  # when the first stop signal arrived

@@ -1,5 +1,4 @@
-"""A stop signal never cuts a store write, an import or pybullet's connection in two: it lands as soon as
-they end."""
+"""A stop signal never cuts a store write or pybullet's connection in two: it lands as soon as they end."""
 
 import os
 import subprocess
@@ -83,31 +82,3 @@ def test_a_stop_signal_while_pybullet_connects_lands_once_the_client_is_whole():
     # it lands once the main thread has left pybullet's client: in the simulator's build or just after it
     assert stopped.stdout.splitlines()[-1] == "stopped by SIGTERM", stopped.stderr
     assert "Traceback" not in stopped.stderr and "Exception ignored" not in stopped.stderr
-
-
-IMPORT_STOPPED = """\
-import os, signal, sys, threading, time
-from lever_flow import stopping
-
-with open(os.path.join(sys.argv[1], "slow_module.py"), "w") as f:  # the signal lands mid-import
-    f.write("import os, signal, time\\nos.kill(os.getpid(), signal.SIGTERM)\\ntime.sleep(0.3)\\n")
-sys.path.insert(0, sys.argv[1])
-stopping.stop_like_ctrl_c()
-try:
-    import slow_module
-    print("imported", flush=True)
-    time.sleep(5)
-except KeyboardInterrupt as stop:
-    print(stop, flush=True)
-imported = threading.Thread(target=lambda: __import__("slow_module"))  # as MLflow's metrics thread imports
-imported.start()
-imported.join(timeout=5)
-print("module lock free" if not imported.is_alive() else "module lock held", flush=True)
-"""
-
-
-def test_a_stop_signal_inside_an_import_lands_after_it_and_leaves_no_module_lock_held(tmp_path):
-    stopped = run_script(IMPORT_STOPPED, str(tmp_path))
-    assert stopped.stdout.splitlines() == ["imported", "stopped by SIGTERM", "module lock free"], (
-        stopped.stderr
-    )
