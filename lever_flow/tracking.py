@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import importlib.util
 import json
 import logging
 import os
 import subprocess
+import sys
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -18,6 +20,15 @@ import mlflow
 from mlflow.store.db.db_types import DATABASE_ENGINES
 
 from lever_flow import store
+
+# MLflow looks for a Spark session each time it builds a client: an import of pyspark.sql that fails, after
+# a search of sys.path, inside that module's import lock. A stop that cuts one leaves the lock held; MLflow's
+# system-metrics thread, looking next, then waits for it forever, and ending the run waits for that thread
+# (a deploy stopped as it began hung so). Where there is no pyspark, say so once: each such import then
+# fails at once, taking no lock.
+if importlib.util.find_spec("pyspark") is None:
+    for _absent in ("pyspark", "pyspark.sql"):
+        sys.modules.setdefault(_absent, None)
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"  # MLflow's own default store; artefacts under ./mlruns
 SERVER_TIMEOUT_S = 5.0  # a tracking server that has not answered by then is not there
