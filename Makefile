@@ -24,8 +24,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
 
 assets: $(STAMP)
-	$(BIN)/python -m lever_flow.envs.urdf
-	$(BIN)/python -m lever_flow.envs.mjcf
+	$(BIN)/python -m envs.urdf
+	$(BIN)/python -m envs.mjcf
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py

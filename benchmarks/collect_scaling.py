@@ -20,8 +20,8 @@ import statistics
 import time
 
 import torch
-from lever_flow.envs import BACKENDS, env_class
 
+from envs import BACKENDS, env_class
 from lever_flow.agent.agent import make_agent
 from lever_flow.agent.config import AgentConfig, CollectorConfig
 from lever_flow.agent.loop import make_collector

@@ -30,15 +30,15 @@ import argparse
 import json
 
 import numpy as np
-from lever_flow.envs.emulator.process import EmulatorProcess
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.lever_sensor import adc_to_angle, angle_to_adc
-from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.hardware.sim import hardware_env
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.params import START_POSE_TOLERANCE
-from lever_flow.envs.task import PAPER_TEST_EPISODES, STATE_NAMES, TaskConfig
 
+from envs.emulator.process import EmulatorProcess
+from envs.hardware import xm430
+from envs.hardware.lever_sensor import adc_to_angle, angle_to_adc
+from envs.hardware.robot import HardwareConfig
+from envs.hardware.sim import hardware_env
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.params import START_POSE_TOLERANCE
+from envs.task import PAPER_TEST_EPISODES, STATE_NAMES, TaskConfig
 from lever_flow.agent.checkpoint import load_policy
 from lever_flow.episodes.record import EpisodeRecord, run_episode
 

@@ -16,13 +16,13 @@ import time
 
 import numpy as np
 import torch
-from lever_flow.envs.emulator.process import EmulatorProcess
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.dynamixel import DynamixelBus
-from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.hardware.sim import hardware_env
-from lever_flow.envs.task import PAPER_TEST_EPISODES, TaskConfig
 
+from envs.emulator.process import EmulatorProcess
+from envs.hardware import xm430
+from envs.hardware.dynamixel import DynamixelBus
+from envs.hardware.robot import HardwareConfig
+from envs.hardware.sim import hardware_env
+from envs.task import PAPER_TEST_EPISODES, TaskConfig
 from lever_flow.episodes.record import run_episode
 from lever_flow.workflow.stages.deploy import control_rate
 

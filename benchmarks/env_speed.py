@@ -18,8 +18,9 @@ import json
 import time
 
 import numpy as np
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.pybullet_sim import LeverPyBulletEnv
 
 BACKENDS = {"pybullet": LeverPyBulletEnv, "mujoco": LeverMuJoCoEnv}
 TARGET_OVERHEAD = 0.25

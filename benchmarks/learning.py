@@ -36,11 +36,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-from lever_flow.envs.task import PAPER_TEST_EPISODES, TaskConfig
 from train_pybullet import Floor, PhysicsClock, chained, held_out_summary
 from transfer import code_fingerprint, positive
 
+from envs.pybullet_sim import LeverPyBulletEnv
+from envs.task import PAPER_TEST_EPISODES, TaskConfig
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig, DemonstrationConfig
 from lever_flow.agent.loop import demonstration_seeds, train

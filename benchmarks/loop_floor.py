@@ -24,12 +24,12 @@ from unittest import mock
 
 import numpy as np
 import torch
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-from lever_flow.envs.task import TaskConfig
 from tensordict import TensorDict
 from train_pybullet import Floor, PhysicsClock
 from transfer import positive
 
+from envs.pybullet_sim import LeverPyBulletEnv
+from envs.task import TaskConfig
 from lever_flow.agent import loop
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.config import AgentConfig, CollectorConfig

@@ -24,10 +24,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.reality import PROFILES, profile
-from lever_flow.envs.task import PAPER_TEST_EPISODES, TaskConfig
-
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.reality import PROFILES, profile
+from envs.task import PAPER_TEST_EPISODES, TaskConfig
 from lever_flow import tracking
 from lever_flow.agent.checkpoint import load_policy
 from lever_flow.agent.loop import held_out_seeds

@@ -23,11 +23,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-from lever_flow.envs.randomization import Dynamics, DynamicsRandomization
-from lever_flow.envs.task import TaskConfig
 
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.pybullet_sim import LeverPyBulletEnv
+from envs.randomization import Dynamics, DynamicsRandomization
+from envs.task import TaskConfig
 from lever_flow.agent.checkpoint import load_agent
 from lever_flow.agent.loop import held_out_seeds
 from lever_flow.episodes.record import run_episodes, summary

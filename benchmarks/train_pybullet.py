@@ -29,14 +29,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-from lever_flow.envs.task import TaskConfig
 from transfer import positive, pretrained_file
 
+from envs.pybullet_sim import LeverPyBulletEnv
+from envs.task import REWARD_RANGE, TaskConfig
 from lever_flow.agent.agent import adam
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import COLLECTOR_BACKENDS, AgentConfig, CollectorConfig
 from lever_flow.agent.loop import held_out_seeds, train
+from lever_flow.agent.loss import target_clip
 from lever_flow.agent.networks import Actor, Critic
 from lever_flow.episodes.record import run_episodes, summary
 
@@ -67,7 +68,7 @@ class BareUpdate:
         obs, goal, action, reward, next_obs = self.batch
         with torch.no_grad():
             next_q = self.critic_target(next_obs, goal, self.actor_target(next_obs, goal))
-            target = (reward + config.gamma * next_q).clamp(*config.target_clip)
+            target = (reward + config.gamma * next_q).clamp(*target_clip(config.gamma, REWARD_RANGE))
         critic_loss = (critic(obs, goal, action) - target).square().mean()
         pi = actor(obs, goal)
         critic.requires_grad_(False)  # the actor's loss moves the actor only

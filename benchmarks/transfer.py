@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from lever_flow.envs import env_class
 
+from envs import env_class
 from lever_flow.agent.agent import Agent
 from lever_flow.agent.checkpoint import fine_tune_agent, load_agent, save_checkpoint
 from lever_flow.agent.loop import held_out_seeds, train

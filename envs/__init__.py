@@ -9,7 +9,8 @@ import importlib
 from dataclasses import dataclass
 
 import gymnasium
-from lever_flow.envs.task import TaskConfig
+
+from envs.task import TaskConfig
 
 
 @dataclass(frozen=True)
@@ -24,11 +25,9 @@ class Backend:
 
 BACKENDS: dict[str, Backend] = {
     "pybullet": Backend(
-        "lever_flow/LeverPyBullet-v0", "lever_flow.envs.pybullet_sim:LeverPyBulletEnv", randomizes=False
+        "lever_flow/LeverPyBullet-v0", "envs.pybullet_sim:LeverPyBulletEnv", randomizes=False
     ),
-    "mujoco": Backend(
-        "lever_flow/LeverMuJoCo-v0", "lever_flow.envs.mujoco_sim:LeverMuJoCoEnv", randomizes=True
-    ),
+    "mujoco": Backend("lever_flow/LeverMuJoCo-v0", "envs.mujoco_sim:LeverMuJoCoEnv", randomizes=True),
 }
 
 for _backend in BACKENDS.values():

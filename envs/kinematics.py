@@ -10,7 +10,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from lever_flow.envs.params import ARM, ARM_JOINT_NAMES, END_EFFECTOR_LINK
+
+from envs.params import ARM, ARM_JOINT_NAMES, END_EFFECTOR_LINK
 
 _J1, _J2, _J3, _J4 = (ARM.joint(n) for n in ARM_JOINT_NAMES)
 _EE = next(j for j in ARM.joints if j.child == END_EFFECTOR_LINK)

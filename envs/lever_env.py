@@ -5,10 +5,11 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from lever_flow.envs import task
-from lever_flow.envs.randomization import Dynamics, jittered_latency, sample_dynamics
-from lever_flow.envs.reality import NOMINAL, RealityProfile
-from lever_flow.envs.sim import LeverSim, SimState
+
+from envs import task
+from envs.randomization import Dynamics, jittered_latency, sample_dynamics
+from envs.reality import NOMINAL, RealityProfile
+from envs.sim import LeverSim, SimState
 
 
 class LeverEnv(gym.Env):
@@ -19,6 +20,7 @@ class LeverEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+    reward_range = task.REWARD_RANGE  # what compute_reward gives (the agent bounds its value targets by it)
 
     def __init__(
         self,
@@ -144,6 +146,6 @@ class LeverEnv(gym.Env):
     def _info(self) -> dict:
         error = abs(self._lever_angle - self.episode.goal)
         return {
-            "is_success": bool(error < self.config.success_threshold),
+            "is_success": bool(task.success(error, self.config.success_threshold)),
             "lever_angle_error": float(error),
         }

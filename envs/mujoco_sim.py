@@ -6,19 +6,20 @@ import math
 
 import mujoco
 import numpy as np
-from lever_flow.envs.lever_env import LeverEnv
-from lever_flow.envs.mjcf import SCENE_XML
-from lever_flow.envs.params import (
+
+from envs.lever_env import LeverEnv
+from envs.mjcf import SCENE_XML
+from envs.params import (
     ARM_JOINT_NAMES,
     END_EFFECTOR_LINK,
     GRIPPER_JOINT_NAMES,
     LEVER,
     lever_inertial,
 )
-from lever_flow.envs.randomization import Dynamics
-from lever_flow.envs.reality import NOMINAL, RealityProfile
-from lever_flow.envs.sim import SimState
-from lever_flow.envs.task import TaskConfig
+from envs.randomization import Dynamics
+from envs.reality import NOMINAL, RealityProfile
+from envs.sim import SimState
+from envs.task import TaskConfig
 
 _JOINTS = (*ARM_JOINT_NAMES, *GRIPPER_JOINT_NAMES)
 # model arrays that dynamics randomisation writes; restored to their nominal values every reset

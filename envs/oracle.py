@@ -9,8 +9,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from lever_flow.envs import task
-from lever_flow.envs.params import GRIPPER_CLOSED, GRIPPER_OPEN
+
+from envs import task
+from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN
 
 _STANDOFF = 0.045  # m the end effector backs off the handle along its axis before and after grasping
 _REACHED = 0.02  # rad: joints this close to their target count as there

@@ -3,7 +3,7 @@
 Arm kinematics, inertias, limits and actuator figures are ROBOTIS's published values (its e-Manual for
 the OpenMANIPULATOR-X and the XM430-W350); geometry is our own simple boxes, and everything about the lever
 is ours (docs/spec.md). The URDF files under ``envs/assets`` are generated from this module
-(``python -m lever_flow.envs.urdf``), and the analytic kinematics read their joint origins from here, so
+(``python -m envs.urdf``), and the analytic kinematics read their joint origins from here, so
 nothing is written down twice.
 """
 

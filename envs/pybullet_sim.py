@@ -9,9 +9,10 @@ import sys
 import weakref
 
 import numpy as np
-from lever_flow.envs import check_randomization
-from lever_flow.envs.lever_env import LeverEnv
-from lever_flow.envs.params import (
+
+from envs import check_randomization
+from envs.lever_env import LeverEnv
+from envs.params import (
     ARM,
     ARM_JOINT_NAMES,
     END_EFFECTOR_LINK,
@@ -19,9 +20,9 @@ from lever_flow.envs.params import (
     GRIPPER_JOINT_NAMES,
     LEVER,
 )
-from lever_flow.envs.sim import SimState
-from lever_flow.envs.task import TaskConfig
-from lever_flow.envs.urdf import ARM_URDF, LEVER_URDF
+from envs.sim import SimState
+from envs.task import TaskConfig
+from envs.urdf import ARM_URDF, LEVER_URDF
 
 
 @contextlib.contextmanager

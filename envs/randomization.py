@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from lever_flow.envs.params import LEVER_DAMPING, LEVER_FRICTION, LEVER_LENGTH, START_POSE_TOLERANCE
+
+from envs.params import LEVER_DAMPING, LEVER_FRICTION, LEVER_LENGTH, START_POSE_TOLERANCE
 
 Range = tuple[float, float]
 MAX_HOME_POSE_ERROR = 0.2  # rad: beyond it a "home" start is another pose

@@ -14,7 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-from lever_flow.envs.randomization import LEVER_COUNT_RAD, jittered_latency
+
+from envs.randomization import LEVER_COUNT_RAD, jittered_latency
 
 ARM_SERVOS = 3  # joints 2-4: the ones the policy moves
 

@@ -6,7 +6,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from lever_flow.envs.randomization import Dynamics
+
+from envs.randomization import Dynamics
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from lever_flow.envs import kinematics
-from lever_flow.envs.params import (
+from pydantic import StrictInt  # workflow files: YAML's true/false are not the integers 1/0
+
+from envs import kinematics
+from envs.params import (
     ARM,
     ARM_JOINT_NAMES,
     FINGER_THICKNESS,
@@ -23,8 +25,7 @@ from lever_flow.envs.params import (
     LEVER_LENGTH,
     LEVER_PIVOT_HEIGHT,
 )
-from lever_flow.envs.randomization import DynamicsRandomization
-from pydantic import StrictInt  # workflow files: YAML's true/false are not the integers 1/0
+from envs.randomization import DynamicsRandomization
 
 OBSERVATION_SIZE = 19
 STATE_SIZE = OBSERVATION_SIZE + 1
@@ -126,10 +127,19 @@ class Episode:
         return kinematics.heading_to(self.lever_position)
 
 
+REWARD_RANGE = (-1.0, 0.0)  # what compute_reward can give: the agent bounds its value targets by it
+
+
+def success(error, threshold: float = TaskConfig.success_threshold):
+    """Whether the lever is close enough to its goal: ``error`` (|angle - goal|, rad) under ``threshold``;
+    vectorised. The env, the records and the demonstrations all judge an episode by its last step's."""
+    return np.asarray(error) < threshold
+
+
 def compute_reward(achieved_goal, desired_goal, threshold: float = TaskConfig.success_threshold):
-    """Sparse reward, vectorised over leading dimensions: 0 within ``threshold`` rad, else -1."""
+    """Sparse reward, vectorised over leading dimensions: 0 on success, else -1 (``REWARD_RANGE``)."""
     error = np.abs(np.asarray(achieved_goal) - np.asarray(desired_goal))
-    return -(error[..., 0] >= threshold).astype(np.float32)
+    return np.where(success(error[..., 0], threshold), *reversed(REWARD_RANGE)).astype(np.float32)
 
 
 def handle_position(lever_position: np.ndarray, heading: float, angle: float) -> np.ndarray:

@@ -13,9 +13,9 @@ from typing import Annotated
 import typer
 from typer.core import TyperGroup
 
+from envs import BACKENDS
+from envs.reality import PROFILES
 from lever_flow import stopping
-from lever_flow.envs import BACKENDS
-from lever_flow.envs.reality import PROFILES
 
 
 class Commands(TyperGroup):
@@ -76,10 +76,10 @@ def oracle(
 ) -> None:
     """Roll out the scripted oracle and print each episode's final lever-angle error."""
 
-    from lever_flow.envs import env_class
-    from lever_flow.envs.oracle import OracleController, rollout
-    from lever_flow.envs.randomization import DynamicsRandomization
-    from lever_flow.envs.task import TaskConfig
+    from envs import env_class
+    from envs.oracle import OracleController, rollout
+    from envs.randomization import DynamicsRandomization
+    from envs.task import TaskConfig
 
     _check_randomization(backend, randomize)
     if gui and not _has_display():  # else a silent exit 1
@@ -145,11 +145,11 @@ def train(
     import dataclasses
     import functools
 
+    from envs import env_class
+    from envs.randomization import DynamicsRandomization
+    from envs.task import TaskConfig
     from lever_flow.agent.checkpoint import load_agent, save_checkpoint
     from lever_flow.agent.config import AgentConfig
-    from lever_flow.envs import env_class
-    from lever_flow.envs.randomization import DynamicsRandomization
-    from lever_flow.envs.task import TaskConfig
 
     _check_randomization(backend, randomize)
     target = Path(checkpoint)
@@ -631,9 +631,9 @@ def emulate(
     import dataclasses
     import signal
 
-    from lever_flow.envs.emulator.server import Emulator, Fault
-    from lever_flow.envs.hardware.robot import HardwareConfig
-    from lever_flow.envs.reality import profile
+    from envs.emulator.server import Emulator, Fault
+    from envs.hardware.robot import HardwareConfig
+    from envs.reality import profile
 
     try:
         faults = tuple(Fault.parse(text) for text in fault or ())

@@ -8,17 +8,16 @@ from dataclasses import dataclass
 import mlflow
 import numpy as np
 from matplotlib.figure import Figure  # the object API: no pyplot state, no GUI backend
-from mlflow.entities import RunStatus
 
-from lever_flow import owners, stopping, store, tracking
-from lever_flow.envs.hardware.measure import (
+from envs.hardware.measure import (
     ArmMeasurement,
     fitted_stiffness,
     measure_arm,
     model_response,
     nearest_profiles,
 )
-from lever_flow.envs.hardware.sim import HardwareSim
+from envs.hardware.sim import HardwareSim
+from lever_flow import owners, store, tracking
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.errors import error_line
 from lever_flow.workflow.schema import DeployParams
@@ -42,28 +41,24 @@ def measure_arm_run(params: DeployParams) -> ArmReport:
     tags = {**owners.owner_tags(), tracking.tag("kind"): "measure"}
     run = mlflow.start_run(experiment_id=experiment, run_name="measure", tags=tags)
     try:
-        arm = params.model_dump(
-            mode="json", include={"emulate", "emulator_reality", "emulator_faults", "hardware"}
-        )
-        mlflow.log_params(tracking.flatten(arm))
-        with arm_config(params) as hardware:
-            connected = HardwareSim(hardware, params.task.control_period, emulated=params.emulate)
-            try:
-                measurement = measure_arm(connected)
-            finally:
-                connected.close()  # torque off, however the measurement ends
-        stiffness = fitted_stiffness(measurement)
-        nearest = nearest_profiles(measurement.latency, stiffness)
-        _log(measurement, stiffness, nearest)
-    except KeyboardInterrupt:
-        tracking.end_active_runs(RunStatus.to_string(RunStatus.KILLED), stopping.name())
-        raise
-    except BaseException as error:
-        tracking.end_active_runs(RunStatus.to_string(RunStatus.FAILED), error_line(error))
+        with tracking.ending_runs(error_line):
+            arm = params.model_dump(
+                mode="json", include={"emulate", "emulator_reality", "emulator_faults", "hardware"}
+            )
+            mlflow.log_params(tracking.flatten(arm))
+            with arm_config(params) as hardware:
+                connected = HardwareSim(hardware, params.task.control_period, emulated=params.emulate)
+                try:
+                    measurement = measure_arm(connected)
+                finally:
+                    connected.close()  # torque off, however the measurement ends
+            stiffness = fitted_stiffness(measurement)
+            nearest = nearest_profiles(measurement.latency, stiffness)
+            _log(measurement, stiffness, nearest)
+    except Exception as error:
         if (failure := hardware_failure("measure", error)) is not None:
             raise failure from None
         raise
-    mlflow.end_run()
     return ArmReport(run.info.run_id, measurement.latency, stiffness, nearest)
 
 

@@ -16,9 +16,8 @@ from pathlib import Path
 
 import mlflow
 import numpy as np
-from mlflow.entities import RunStatus
 
-from lever_flow import owners, stopping, tracking
+from lever_flow import owners, source, tracking
 from lever_flow.tracking import ERROR_TAG, SEED_TAG, SWEEP_RUN_TAG, SWEEP_TAG, VARIANT_KEY_TAG, VARIANT_TAG
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.engine import content_hash, run_workflow, stage_results
@@ -27,9 +26,7 @@ from lever_flow.workflow.kinds import KINDS
 from lever_flow.workflow.loader import LoadedWorkflow, load_workflow
 
 EXECUTORS = ("local", "ray")
-FINISHED, FAILED, KILLED = (
-    RunStatus.to_string(s) for s in (RunStatus.FINISHED, RunStatus.FAILED, RunStatus.KILLED)
-)
+FINISHED, FAILED, KILLED = tracking.FINISHED, tracking.FAILED, tracking.KILLED
 NO_GRID = "(base)"  # the label of the only grid point of a sweep over seeds alone
 
 
@@ -364,7 +361,7 @@ def _sweep(
     name = loaded[0].workflow.name
     # created here, before any worker opens the store
     experiment_id = tracking.experiment_id(name, loaded[0].workflow.description)
-    code = tracking.code_version()
+    commit, code = tracking.code_version(), source.source_hash()
     client = mlflow.MlflowClient()
     description = f"{seeds} seeds" + "".join(f"; {key}={','.join(values)}" for key, values in grid)
     sweep = client.create_run(
@@ -373,14 +370,27 @@ def _sweep(
         tags={
             SWEEP_TAG: description,
             tracking.tag("file"): str(file),
-            "mlflow.source.git.commit": code,
+            "mlflow.source.git.commit": commit,
+            tracking.SOURCE_HASH_TAG: code,
             "mlflow.source.name": "lever-flow sweep",
             **owners.owner_tags(),
         },
     )
     sweep_id = sweep.info.run_id
     echo(f"sweep run {sweep_id}: {len(variants)} runs ({description})")
-    try:
+    result: SweepResult | None = None
+
+    def end(status: str, error: str | None) -> None:
+        """The sweep's runs still RUNNING, then the sweep run itself, FAILED too when one of its runs did."""
+        if status == FINISHED:  # what is RUNNING still had a Ray worker that died under it
+            _end_running(sweep_id, FAILED, "its worker stopped")
+            status = FAILED if result.failed else FINISHED
+        else:
+            _end_running(sweep_id, status, error)
+            client.set_tag(sweep_id, ERROR_TAG, error)
+        client.set_terminated(sweep_id, status)
+
+    with tracking.ending_runs(error_line, end):
         for key, value in {"seeds": seeds, "executor": executor, "cpus_per_run": threads}.items():
             client.log_param(sweep_id, key, value)
         outcomes: dict[Variant, Outcome] = {}
@@ -407,20 +417,9 @@ def _sweep(
         for outcome in done:
             outcomes[outcome.variant] = outcome
             echo(f"{_name(outcome.variant)}: {_said(outcome)}")
-        _end_running(sweep_id, FAILED, "its worker stopped")  # a Ray worker that died left its run RUNNING
         ordered = [outcomes[v] for v in variants]
         result = SweepResult(sweep_id, ordered, summarise(ordered))
         _log_summary(client, result, grid, seeds)
-        client.set_terminated(sweep_id, FAILED if result.failed else FINISHED)
-    except KeyboardInterrupt:
-        _end_running(sweep_id, KILLED, stopping.name())
-        client.set_terminated(sweep_id, KILLED)
-        raise
-    except BaseException as error:
-        _end_running(sweep_id, FAILED, error_line(error))
-        client.set_tag(sweep_id, ERROR_TAG, error_line(error))
-        client.set_terminated(sweep_id, FAILED)
-        raise
     return result
 
 

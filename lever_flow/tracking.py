@@ -12,14 +12,17 @@ import subprocess
 import sys
 import urllib.error
 import urllib.request
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
 import mlflow
+from mlflow.entities import RunStatus
 from mlflow.store.db.db_types import DATABASE_ENGINES
 
-from lever_flow import store
+from lever_flow import stopping, store
 
 # MLflow looks for a Spark session each time it builds a client: an import of pyspark.sql that fails, after
 # a search of sys.path, inside that module's import lock. A stop that cuts one leaves the lock held; MLflow's
@@ -85,15 +88,41 @@ POLICY_VERSION_TAG = tag("policy_version")
 MODEL_URI_TAG = tag("model_uri")  # on a deploy run outside any workflow: the policy model it deployed
 TORCH_THREADS_TAG = tag("torch_threads")  # on each stage run that computes: the torch threads it ran with
 NEAREST_PROFILE_TAG = tag("nearest_profile")  # on a measure run: the reality profiles nearest the arm
+SOURCE_HASH_TAG = tag("source_hash")  # on workflow and stage runs: the content hash of the code (source.py)
 
 
-def end_active_runs(status: str, error: str) -> None:
+FINISHED = RunStatus.to_string(RunStatus.FINISHED)
+FAILED = RunStatus.to_string(RunStatus.FAILED)
+KILLED = RunStatus.to_string(RunStatus.KILLED)
+
+
+@contextmanager
+def ending_runs(
+    describe: Callable[[BaseException], str], end: Callable[[str, str | None], None] | None = None
+) -> Iterator[None]:
+    """Around the work of the runs this process opened: ``end(status, error)`` ends them FINISHED when the
+    work returns, KILLED when it is stopped (Ctrl-C, SIGTERM: the error names the stop) and FAILED with
+    ``describe(error)`` on any other error, which goes on. ``end`` defaults to ending the active runs."""
+    end = end or end_active_runs
+    try:
+        yield
+    except KeyboardInterrupt:
+        end(KILLED, stopping.name())
+        raise
+    except BaseException as error:
+        end(FAILED, describe(error))
+        raise
+    end(FINISHED, None)
+
+
+def end_active_runs(status: str, error: str | None = None) -> None:
     """End every run this process has open (a stage run and its workflow run, say) with ``status`` and
     ``error``, the one line that says why, in ``ERROR_TAG``; where the database itself cannot be written
     (read-only, a full disk) there is nothing to record, and the error that led here is the one to tell."""
     while (run := mlflow.active_run()) is not None:
         try:
-            mlflow.MlflowClient().set_tag(run.info.run_id, ERROR_TAG, error)
+            if error is not None:
+                mlflow.MlflowClient().set_tag(run.info.run_id, ERROR_TAG, error)
             mlflow.end_run(status=status)
         except mlflow.exceptions.MlflowException as failure:
             if database_failure(failure) is None:
@@ -283,7 +312,8 @@ def flatten(values: Any, prefix: str = "") -> dict[str, str]:
 
 
 def code_version() -> str:
-    """The git commit of the code that runs; with uncommitted changes, plus a hash of them."""
+    """The git commit of the code that runs, with a hash of any uncommitted changes: provenance for the UI
+    (what a cache key holds is ``source.source_hash``)."""
     root = Path(__file__).resolve().parent.parent
 
     def git(*args: str) -> str:

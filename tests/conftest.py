@@ -1,14 +1,12 @@
 import pytest
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
 
-BACKENDS = {"pybullet": LeverPyBulletEnv, "mujoco": LeverMuJoCoEnv}
+from envs import BACKENDS, env_class
 
 
 @pytest.fixture(params=sorted(BACKENDS))
 def env(request):
     """The lever env on each simulator back-end: the task must behave the same on both."""
-    env = BACKENDS[request.param]()
+    env = env_class(request.param)()
     yield env
     env.close()
 

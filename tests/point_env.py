@@ -9,6 +9,7 @@ class PointGoalEnv(gym.Env):
     """Observation: the point (2); achieved goal: the point; desired goal: the target. Sparse reward."""
 
     horizon = 20
+    reward_range = (-1.0, 0.0)
     step_size = 0.2
     threshold = 0.1
     extent = 0.5  # points and goals start in [-extent, extent]^2: a few full steps apart at most

@@ -14,11 +14,19 @@ from point_env import PointGoalEnv
 from tensordict import TensorDict
 from tiny import LEARNS
 
+from envs.task import REWARD_RANGE
 from lever_flow.agent import exploration
 from lever_flow.agent.agent import make_agent
-from lever_flow.agent.checkpoint import checkpoint_state, fine_tune_agent, load_agent, save_checkpoint
+from lever_flow.agent.checkpoint import (
+    CheckpointError,
+    checkpoint_state,
+    fine_tune_agent,
+    load_agent,
+    save_checkpoint,
+)
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.loop import evaluate, train
+from lever_flow.agent.loss import target_clip
 from lever_flow.agent.normalizer import Normalizer
 
 TINY = LEARNS
@@ -37,7 +45,7 @@ def test_defaults_are_the_papers():
     assert (c.replay_k, c.relabel_ratio, c.batch_size, c.hidden_sizes) == (4, 0.8, 256, (256, 256, 256))
     assert (c.polyak, c.buffer_size, c.updates_per_cycle, c.episodes_per_cycle) == (0.95, 1_000_000, 40, 2)
     assert (c.epochs, c.episodes_per_epoch, c.test_episodes, c.norm_clip) == (50, 30, 10, 5.0)
-    assert c.target_clip == pytest.approx((-50.0, 0.0))
+    assert target_clip(c.gamma, REWARD_RANGE) == pytest.approx((-50.0, 0.0))
     with pytest.raises(ValueError, match="episodes_per_epoch=31"):
         AgentConfig(episodes_per_epoch=31)
 
@@ -66,7 +74,7 @@ def test_networks_start_as_the_her_reference_codes_glorot_uniform_weights_and_ze
 
 
 def _lever_like_env():
-    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+    from envs.pybullet_sim import LeverPyBulletEnv
 
     return LeverPyBulletEnv()
 
@@ -346,6 +354,13 @@ def test_a_fine_tune_draws_its_upstream_share_of_every_batch_from_the_upstream_r
         AgentConfig(upstream_replay_share=1.0)
 
 
+def test_a_ddpg_checkpoint_fine_tuned_as_td3_is_refused_in_one_line_naming_the_setting(tmp_path):
+    pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
+    save_checkpoint(pretrain.agent, tmp_path / "ddpg.pt")
+    with pytest.raises(CheckpointError, match="ddpg.pt: algorithm=td3: the checkpoint was trained with ddpg"):
+        fine_tune_agent(tmp_path / "ddpg.pt", dataclasses.replace(TINY, algorithm="td3"))
+
+
 def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_path):
     pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
     save_checkpoint(pretrain.agent, tmp_path / "pretrain.pt", include_replay=True)
@@ -389,7 +404,7 @@ def test_a_checkpoint_holding_objects_is_refused_in_one_line_and_runs_nothing(tm
     torch.save({"config": {}, "planted": _Planted()}, path)
     with pytest.raises(CheckpointError, match="holds objects other than tensors and plain values") as refused:
         read_checkpoint(path)
-    assert "\n" not in str(refused.value) and "train it again" in str(refused.value)
+    assert "\n" not in str(refused.value) and str(path) in str(refused.value)
     assert "this ran" not in capsys.readouterr().out
 
 
@@ -405,13 +420,14 @@ def test_training_that_diverges_stops_in_one_line_before_the_policy_collects_aga
         train(PointGoalEnv, config, on_epoch=poison, progress=False)
 
 
-def test_a_checkpoint_saved_when_the_agent_owned_the_grasp_start_share_still_loads(tmp_path):
-    agent = make_agent(PointGoalEnv(), TINY)
-    state = checkpoint_state(agent)
-    state["config"]["grasp_start_probability"] = 0.5  # what checkpoints held before TaskConfig owned it
-    torch.save(state, tmp_path / "old.pt")
-    loaded = load_agent(tmp_path / "old.pt")
-    assert loaded.config == TINY and not hasattr(loaded.config, "grasp_start_probability")
+def test_a_checkpoint_whose_config_has_a_setting_the_agent_does_not_know_is_refused_naming_it(tmp_path):
+    from lever_flow.agent.checkpoint import CheckpointError
+
+    state = checkpoint_state(make_agent(PointGoalEnv(), TINY))
+    state["config"]["grasp_start_probability"] = 0.5  # a task setting: not the agent's
+    torch.save(state, tmp_path / "odd.pt")
+    with pytest.raises(CheckpointError, match="config has settings the agent does not know: grasp_start"):
+        load_agent(tmp_path / "odd.pt")
 
 
 @pytest.mark.parametrize("saved_as", ["checkpoint", "policy file"])

@@ -36,9 +36,8 @@ def test_the_hand_written_loop_collects_what_torchrls_collector_does(monkeypatch
     """``loop_floor.py`` compares the two collectors' cost: they must collect the same episodes."""
     import functools
 
-    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-    from lever_flow.envs.task import TaskConfig
-
+    from envs.pybullet_sim import LeverPyBulletEnv
+    from envs.task import TaskConfig
     from lever_flow.agent.agent import make_agent
     from lever_flow.agent.config import AgentConfig, CollectorConfig
     from lever_flow.agent.loop import as_episodes, make_collector

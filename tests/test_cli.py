@@ -80,8 +80,7 @@ def test_train_resume_from_what_is_not_a_checkpoint_is_one_clear_line(tmp_path, 
 
 
 def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings(tmp_path):
-    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-
+    from envs.pybullet_sim import LeverPyBulletEnv
     from lever_flow.agent.agent import make_agent
     from lever_flow.agent.checkpoint import load_agent, save_checkpoint
     from lever_flow.agent.config import AgentConfig

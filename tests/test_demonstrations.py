@@ -51,7 +51,7 @@ def coded_agent(upstream_share: float = 0.0, batch_share: float = 0.25) -> Agent
         upstream_replay_share=upstream_share,
         demonstrations=DemonstrationConfig(batch_share=batch_share),
     )
-    agent = Agent(config, 2, 1, 2, T)
+    agent = Agent(config, 2, 1, 2, T, (-1.0, 0.0))
 
     def replay(first_id: int, count: int, size: int) -> HindsightReplayBuffer:
         buffer = HindsightReplayBuffer(size * T, T, exact_match, config.relabel_ratio, agent.replay_generator)
@@ -242,9 +242,8 @@ def test_a_checkpoint_trained_with_demonstrations_resumes_exactly(tmp_path):
 
 
 def test_demonstrations_are_recorded_as_the_collectors_episodes_and_load_without_pickle(tmp_path):
-    from lever_flow.envs import env_class
-    from lever_flow.envs.task import TaskConfig
-
+    from envs import env_class
+    from envs.task import TaskConfig
     from lever_flow.episodes.demonstrations import Demonstrations, record
 
     task = TaskConfig(horizon=10, grasp_start_probability=0.5)
@@ -301,14 +300,11 @@ stages:
 
 @pytest.fixture
 def engine(tmp_path, monkeypatch):
-    """The engine in-process on a temporary store, with one code version for all its runs (the working
-    tree may change under a test while others edit it), and the tiny workflow's file."""
-    from lever_flow import tracking
+    """The engine in-process on a temporary store, and the tiny workflow's file."""
     from lever_flow.workflow import engine
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")  # restored afterwards
-    monkeypatch.setattr(tracking, "code_version", lambda: "test")
     (tmp_path / "demos.yaml").write_text(WORKFLOW)
     return engine, tmp_path
 

@@ -5,10 +5,11 @@ import time
 
 import dynamixel_sdk as sdk
 import pytest
-from lever_flow.envs.emulator import protocol2 as p2
-from lever_flow.envs.emulator.process import EmulatorProcess
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.robot import HardwareConfig
+
+from envs.emulator import protocol2 as p2
+from envs.emulator.process import EmulatorProcess
+from envs.hardware import xm430
+from envs.hardware.robot import HardwareConfig
 
 # Protocol 2.0 examples of the ROBOTIS e-Manual (ID 1)
 EMANUAL = {

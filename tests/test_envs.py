@@ -1,12 +1,13 @@
 """The lever goal env on both back-ends: the Gymnasium contract, determinism, physics that can be grasped."""
 
 import gymnasium as gym
-import lever_flow.envs  # noqa: F401  (registers the env)
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from lever_flow.envs import kinematics, task
-from lever_flow.envs.params import GRIPPER_CLOSED
+
+import envs  # noqa: F401  (registers the env)
+from envs import kinematics, task
+from envs.params import GRIPPER_CLOSED
 
 
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")  # unbounded by design
@@ -102,7 +103,7 @@ def test_grasp_start_holds_the_handle_between_the_fingers(env):
 
 
 def test_the_grasped_lever_turns_with_the_arm_without_slipping(env):
-    from lever_flow.envs.oracle import OracleController
+    from envs.oracle import OracleController
 
     controller = OracleController(env.config)
     obs, _ = env.reset(seed=4, options={"start": "grasp", "lever_angle": -0.6, "goal": 0.8})
@@ -120,7 +121,7 @@ def test_the_grasped_lever_turns_with_the_arm_without_slipping(env):
 
 
 def test_rgb_render():
-    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+    from envs.pybullet_sim import LeverPyBulletEnv
 
     env = LeverPyBulletEnv(render_mode="rgb_array")
     env.reset(seed=0)
@@ -130,7 +131,7 @@ def test_rgb_render():
 
 
 def test_unknown_render_mode_is_refused():
-    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
+    from envs.pybullet_sim import LeverPyBulletEnv
 
     with pytest.raises(ValueError, match="render_mode"):
         LeverPyBulletEnv(render_mode="hologram")

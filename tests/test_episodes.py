@@ -4,9 +4,9 @@ import mlflow
 import numpy as np
 import pytest
 import torch
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.task import PAPER_TEST_EPISODES, STATE_SIZE, TaskConfig
 
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.task import PAPER_TEST_EPISODES, STATE_SIZE, TaskConfig
 from lever_flow.episodes.record import EpisodeRecord, run_episode, summary, wilson_interval
 from lever_flow.episodes.review import EPISODES_INDEX, load_episodes, log_episodes
 from lever_flow.workflow.artefacts import TEST_EPISODES_DIR
@@ -83,7 +83,8 @@ def _record_with_errors(errors) -> EpisodeRecord:
     states = np.zeros((steps, STATE_SIZE), dtype=np.float32)
     states[:, 18], states[:, 19] = 0.3 + np.asarray(errors), 0.3
     zeros = np.zeros((steps - 1, 4), dtype=np.float32)
-    return EpisodeRecord(states, zeros, zeros[:, 0], np.zeros((steps, 3)), np.arange(steps) * 0.05)
+    times = np.arange(steps) * 0.05
+    return EpisodeRecord(states, zeros, zeros[:, 0], np.zeros((steps, 3)), times, np.abs(np.asarray(errors)))
 
 
 def test_the_summary_tells_near_misses_and_goals_reached_then_lost_from_the_rest():
@@ -118,7 +119,7 @@ def test_the_success_interval_is_wilsons(successes, trials, low, high):
 
 
 def test_an_episode_succeeds_by_the_envs_rule_even_where_the_lever_angle_it_observed_is_noisy():
-    from lever_flow.envs.randomization import DynamicsRandomization
+    from envs.randomization import DynamicsRandomization
 
     noisy = DynamicsRandomization(enabled=True, observation_noise=(0.05, 0.05))  # 2 thresholds of noise
     env = LeverMuJoCoEnv(TaskConfig(min_start_goal_gap=0.0, randomization=noisy))

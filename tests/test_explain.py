@@ -11,11 +11,18 @@ import numpy as np
 import pydantic
 import pytest
 import torch
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.task import ACTION_NAMES, PAPER_TEST_EPISODES, STATE_NAMES, STATE_SIZE, TaskConfig
 from mlflow.entities import RunStatus
 from mlflow.tracking import MlflowClient
 
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.task import (
+    ACTION_NAMES,
+    PAPER_TEST_EPISODES,
+    REWARD_RANGE,
+    STATE_NAMES,
+    STATE_SIZE,
+    TaskConfig,
+)
 from lever_flow import tracking
 from lever_flow.agent import history
 from lever_flow.agent.agent import Agent
@@ -80,7 +87,7 @@ def test_a_linear_policy_gets_its_exact_shapley_values_from_both_estimators():
 def _agent(hidden_sizes: tuple[int, ...], states: np.ndarray, seed: int = 0) -> Agent:
     """An untrained agent whose normalisers have seen ``states`` (so normalisation does something)."""
     torch.manual_seed(seed)
-    agent = Agent(AgentConfig(hidden_sizes=hidden_sizes), STATE_SIZE - 1, 1, 4, HORIZON)
+    agent = Agent(AgentConfig(hidden_sizes=hidden_sizes), STATE_SIZE - 1, 1, 4, HORIZON, REWARD_RANGE)
     agent.observation_normalizer.update(torch.as_tensor(states[:, :-1]))
     agent.goal_normalizer.update(torch.as_tensor(states[:, -1:]))
     return agent
@@ -106,7 +113,7 @@ def test_a_policy_with_memory_is_explained_by_physical_feature_and_its_grouped_v
     torch.manual_seed(0)
     config = AgentConfig(hidden_sizes=(64, 64), previous_actions=remembered)
     memory = remembered * len(ACTION_NAMES)
-    agent = Agent(config, STATE_SIZE - 1 + memory, 1, 4, HORIZON)
+    agent = Agent(config, STATE_SIZE - 1 + memory, 1, 4, HORIZON, REWARD_RANGE)
     inputs = _states(200) @ np.eye(STATE_SIZE, STATE_SIZE + memory, dtype=np.float32)
     inputs[:, STATE_SIZE:] = np.random.default_rng(1).uniform(-1, 1, (200, memory))
     observed = [*range(STATE_SIZE - 1), *range(STATE_SIZE, STATE_SIZE + memory)]  # the actor's observation

@@ -15,17 +15,17 @@ import dynamixel_sdk as sdk
 import numpy as np
 import pytest
 import torch
-from lever_flow.envs.emulator.process import EmulatorProcess
-from lever_flow.envs.emulator.server import Fault
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.dynamixel import DynamixelBus
-from lever_flow.envs.hardware.errors import HardwareError
-from lever_flow.envs.hardware.lever_sensor import adc_to_angle, angle_to_adc, parse_line
-from lever_flow.envs.hardware.robot import LOWER, UPPER, HardwareConfig, Robot, safe_goals
-from lever_flow.envs.hardware.sim import hardware_env
-from lever_flow.envs.kinematics import heading_to
-from lever_flow.envs.task import PAPER_TEST_EPISODES, NonFiniteAction, TaskConfig
 
+from envs.emulator.process import EmulatorProcess
+from envs.emulator.server import Fault
+from envs.hardware import xm430
+from envs.hardware.dynamixel import DynamixelBus
+from envs.hardware.errors import HardwareError
+from envs.hardware.lever_sensor import adc_to_angle, angle_to_adc, parse_line
+from envs.hardware.robot import LOWER, UPPER, HardwareConfig, Robot, safe_goals
+from envs.hardware.sim import hardware_env
+from envs.kinematics import heading_to
+from envs.task import PAPER_TEST_EPISODES, NonFiniteAction, TaskConfig
 from lever_flow.episodes.record import run_episode
 
 CONFIG = HardwareConfig()
@@ -268,9 +268,9 @@ def test_the_watchdog_ends_the_episode_and_leaves_the_torque_off(fault, message,
 CTRL_C_SCRIPT = textwrap.dedent(
     """
     import signal, sys, torch
-    from lever_flow.envs.hardware.robot import HardwareConfig
-    from lever_flow.envs.hardware.sim import hardware_env
-    from lever_flow.envs.task import PAPER_TEST_EPISODES, NonFiniteAction, TaskConfig
+    from envs.hardware.robot import HardwareConfig
+    from envs.hardware.sim import hardware_env
+    from envs.task import PAPER_TEST_EPISODES, NonFiniteAction, TaskConfig
     from lever_flow.episodes.record import run_episode
 
     class Still(torch.nn.Module):
@@ -425,8 +425,8 @@ def test_a_lost_status_packet_is_asked_again_not_taken_for_a_silent_servo(monkey
 ORPHAN_SCRIPT = textwrap.dedent(
     """
     import time
-    from lever_flow.envs.emulator.process import EmulatorProcess
-    from lever_flow.envs.hardware.robot import HardwareConfig
+    from envs.emulator.process import EmulatorProcess
+    from envs.hardware.robot import HardwareConfig
 
     emulator = EmulatorProcess(HardwareConfig())
     print(emulator.process.pid, flush=True)

@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-from lever_flow.envs import kinematics
-from lever_flow.envs.params import HOME
-from lever_flow.envs.pybullet_sim import PyBulletSim
+
+from envs import kinematics
+from envs.params import HOME
+from envs.pybullet_sim import PyBulletSim
 
 LOWER = np.array([-np.pi, -1.5, -1.5, -1.7])
 UPPER = np.array([np.pi, 1.5, 1.4, 1.97])

@@ -1,17 +1,19 @@
 """The house's rooms: lower rooms never import higher ones, and no two modules import each other."""
 
 import ast
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("envs", "lever_flow")  # envs/ installs as lever_flow.envs
+PACKAGES = ("envs", "lever_flow")  # each the folder it names
 
 
 def _module_name(path: Path) -> str:
     parts = path.relative_to(ROOT).with_suffix("").parts
-    parts = ("lever_flow", *parts) if parts[0] == "envs" else parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
@@ -38,23 +40,7 @@ GRAPH = _imports()
 @pytest.mark.parametrize(
     "room, forbidden",
     [
-        (
-            "lever_flow.envs",
-            (
-                "lever_flow.agent",
-                "lever_flow.episodes",
-                "lever_flow.explain",
-                "lever_flow.workflow",
-                "lever_flow.tracking",
-                "lever_flow.cli",
-                "lever_flow.sweep",
-                "lever_flow.owners",
-                "lever_flow.stopping",
-                "lever_flow.store",
-                "lever_flow.threads",
-                "lever_flow.measure",
-            ),
-        ),
+        ("envs", ("lever_flow",)),  # the task and its simulators: the lowest room
         (
             "lever_flow.agent",
             ("lever_flow.episodes", "lever_flow.explain", "lever_flow.tracking", "lever_flow.workflow"),
@@ -82,3 +68,19 @@ def test_no_two_modules_import_each_other():
         f"{a} <-> {b}" for a, imported in GRAPH.items() for b in imported if a < b and a in GRAPH.get(b, ())
     )
     assert pairs == []
+
+
+def test_the_root_cli_runs_from_a_bare_checkout_importing_the_checkout_s_own_files(tmp_path):
+    """Every import path is the file it names: a copy of the checkout, never installed, runs its own
+    ``cli.py`` on its own ``lever_flow/`` and ``envs/``."""
+    for name in PACKAGES:
+        shutil.copytree(ROOT / name, tmp_path / name, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "cli.py", tmp_path / "cli.py")
+    where = "import envs, lever_flow.cli; print(envs.__file__, lever_flow.cli.__file__)"
+    imported = subprocess.run([sys.executable, "-c", where], cwd=tmp_path, capture_output=True, text=True)
+    assert imported.returncode == 0, imported.stderr[-2000:]
+    assert all(Path(f).is_relative_to(tmp_path) for f in imported.stdout.split())
+    helped = subprocess.run(
+        [sys.executable, "cli.py", "--help"], cwd=tmp_path, capture_output=True, text=True
+    )
+    assert helped.returncode == 0 and "Usage" in helped.stdout, helped.stderr[-2000:]

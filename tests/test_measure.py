@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from lever_flow.envs.emulator.process import EmulatorProcess
-from lever_flow.envs.hardware import measure
-from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.hardware.sim import HardwareSim
-from lever_flow.envs.reality import FTDI_LATENCY_TIMER, PROFILES
 from mlflow.tracking import MlflowClient
 
+from envs.emulator.process import EmulatorProcess
+from envs.hardware import measure
+from envs.hardware.robot import HardwareConfig
+from envs.hardware.sim import HardwareSim
+from envs.reality import FTDI_LATENCY_TIMER, PROFILES
 from lever_flow import tracking
 
 LEVER_FLOW = str(Path(sys.executable).parent / "lever-flow")

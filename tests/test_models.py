@@ -2,12 +2,12 @@
 
 import xml.etree.ElementTree as ET
 
-from lever_flow.envs import params, urdf
+from envs import params, urdf
 
 
 def test_checked_in_urdfs_are_generated_from_params():
     for path, text in urdf.generated().items():
-        assert path.read_text() == text, f"{path.name} is stale: run `python -m lever_flow.envs.urdf`"
+        assert path.read_text() == text, f"{path.name} is stale: run `python -m envs.urdf`"
 
 
 def test_robotis_joint_and_link_names():

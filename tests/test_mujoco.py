@@ -3,18 +3,17 @@
 import mujoco
 import numpy as np
 import pytest
-from lever_flow.envs import kinematics, mjcf, params
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv, MuJoCoSim
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv, PyBulletSim
+
+from envs import kinematics, mjcf, params
+from envs.mujoco_sim import LeverMuJoCoEnv, MuJoCoSim
+from envs.pybullet_sim import LeverPyBulletEnv, PyBulletSim
 
 LOWER = np.array([-np.pi, -1.5, -1.5, -1.7])
 UPPER = np.array([np.pi, 1.5, 1.4, 1.97])
 
 
 def test_checked_in_scene_is_generated_from_params():
-    assert mjcf.SCENE_XML.read_text() == mjcf.to_mjcf(), (
-        "lever_scene.xml is stale: run `python -m lever_flow.envs.mjcf`"
-    )
+    assert mjcf.SCENE_XML.read_text() == mjcf.to_mjcf(), "lever_scene.xml is stale: run `python -m envs.mjcf`"
 
 
 def test_servos_and_lever_carry_the_published_and_declared_values():
@@ -67,7 +66,7 @@ def test_lever_pose_reaches_both_back_ends_alike():
         np.testing.assert_allclose(a.end_effector, b.end_effector, atol=1e-6)
         # the handle sits where the task says it does, in MuJoCo's own geometry
         handle = mj.data.geom_xpos[mj.model.geom("lever_link_geom1").id]
-        from lever_flow.envs.task import handle_position
+        from envs.task import handle_position
 
         np.testing.assert_allclose(handle, handle_position(position, heading, angle), atol=1e-9)
     finally:

@@ -1,6 +1,6 @@
 """Proof that the task is solvable with this physics: the scripted oracle."""
 
-from lever_flow.envs.oracle import OracleController, rollout
+from envs.oracle import OracleController, rollout
 
 
 def test_oracle_succeeds_from_home_in_at_least_90_percent_of_100_seeded_episodes(env):  # both back-ends

@@ -4,11 +4,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.params import HOME, START_POSE_TOLERANCE
-from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-from lever_flow.envs.randomization import Dynamics, DynamicsRandomization
-from lever_flow.envs.task import TaskConfig
+
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.params import HOME, START_POSE_TOLERANCE
+from envs.pybullet_sim import LeverPyBulletEnv
+from envs.randomization import Dynamics, DynamicsRandomization
+from envs.task import TaskConfig
 
 ON = DynamicsRandomization(enabled=True)
 
@@ -154,7 +155,7 @@ BENCH = {"joint_gain_spread": 0.2, "command_latency": (0.0, 0.03), "latency_jitt
 
 
 def test_the_benchs_ranges_draw_joint_gains_latency_and_lever_counts_and_leave_earlier_draws_as_they_were():
-    from lever_flow.envs.randomization import LEVER_COUNT_RAD, sample_dynamics
+    from envs.randomization import LEVER_COUNT_RAD, sample_dynamics
 
     wide = dataclasses.replace(ON, **BENCH)
     counted = 0

@@ -4,8 +4,9 @@ import dataclasses
 
 import numpy as np
 import pytest
-from lever_flow.envs.mujoco_sim import _RANDOMISED, LeverMuJoCoEnv
-from lever_flow.envs.reality import NOMINAL, PROFILES, RealityProfile, profile
+
+from envs.mujoco_sim import _RANDOMISED, LeverMuJoCoEnv
+from envs.reality import NOMINAL, PROFILES, RealityProfile, profile
 
 # the model arrays a profile's field may write; the fields that move the arm or the lever (the rest only
 # change what the policy reads)

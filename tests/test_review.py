@@ -13,18 +13,18 @@ import numpy as np
 import pytest
 import rerun.chunk
 import torch
-from lever_flow.envs.mujoco_sim import LeverMuJoCoEnv
-from lever_flow.envs.oracle import OracleController
-from lever_flow.envs.params import ARM, END_EFFECTOR_LINK, LEVER, LEVER_LENGTH
-from lever_flow.envs.task import PAPER_TEST_EPISODES, handle_position
-from lever_flow.envs.urdf import ARM_URDF, LEVER_URDF
 from rerun.urdf import UrdfTree
 from scipy.spatial.transform import Rotation
 
+from envs.mujoco_sim import LeverMuJoCoEnv
+from envs.oracle import OracleController
+from envs.params import ARM, END_EFFECTOR_LINK, LEVER, LEVER_LENGTH
+from envs.task import PAPER_TEST_EPISODES, handle_position
+from envs.urdf import ARM_URDF, LEVER_URDF
 from lever_flow.episodes.plots import gripper_changes
 from lever_flow.episodes.record import run_episode
 from lever_flow.episodes.recording import ARM_FRAMES, LEVER_FRAMES, WORLD_FRAME, record_episode
-from lever_flow.episodes.review import log_episodes, recording_id
+from lever_flow.episodes.review import episodes_dataset, log_episodes, recording_id
 from lever_flow.workflow.artefacts import TEST_EPISODES_DIR
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -174,6 +174,22 @@ def test_gripper_changes_are_the_oracle_closing_on_the_handle_then_letting_go(re
         assert all(a[1] != b[1] for a, b in zip(changes, changes[1:]))
         for t, opened in changes:
             assert (record.actions[t, 3] >= 0) == opened
+
+
+def test_the_episodes_dataset_declares_its_columns_types_without_a_warning_and_a_missing_seed_as_nan(
+    records, tmp_path
+):
+    import warnings
+
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    dataset = episodes_dataset(records, "the paper's test episodes")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # MLflow's hint on integer columns, or any other
+        with mlflow.start_run():
+            mlflow.log_input(dataset, context="evaluation")
+    types = {c["name"]: c["type"] for c in json.loads(dataset.to_dict()["schema"])["mlflow_colspec"]}
+    assert types["seed"] == "double" and types["start"] == "string" and types["goal"] == "double"
+    assert dataset.df["seed"].isna().all()  # the paper's five are given, not drawn from a seed
 
 
 def test_log_episodes_refuses_without_an_active_run_or_episodes(records):

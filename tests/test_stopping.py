@@ -59,7 +59,7 @@ SIM_BUILD_STOPPED = """\
 import os, signal, time
 import pybullet
 from lever_flow import stopping
-from lever_flow.envs.pybullet_sim import PyBulletSim
+from envs.pybullet_sim import PyBulletSim
 
 connect = pybullet.connect
 def stop_while_connecting(*args, **kwargs):  # the signal lands while pybullet's client is half-built

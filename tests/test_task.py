@@ -4,9 +4,10 @@ import math
 
 import numpy as np
 import pytest
-from lever_flow.envs import task
-from lever_flow.envs.kinematics import forward_kinematics
-from lever_flow.envs.params import ARM, GRIPPER_CLOSED, GRIPPER_OPEN
+
+from envs import task
+from envs.kinematics import forward_kinematics
+from envs.params import ARM, GRIPPER_CLOSED, GRIPPER_OPEN
 
 CONFIG = task.TaskConfig()
 

@@ -319,8 +319,7 @@ def test_a_deploy_without_its_hardware_fails_in_one_line_and_leaves_no_run_runni
 
 @pytest.mark.parametrize("stop", ["ctrl-c", "hardware-fault"])
 def test_the_episodes_a_deploy_finished_before_it_stopped_are_logged_on_its_run(smoke, monkeypatch, stop):
-    from lever_flow.envs.hardware.errors import HardwareError
-
+    from envs.hardware.errors import HardwareError
     from lever_flow import tracking
     from lever_flow.workflow import engine
     from lever_flow.workflow.errors import WorkflowError
@@ -597,6 +596,11 @@ EXPLAIN = DEPLOY + "  e:\n    kind: explain\n    needs: [d]\n"
             ["d.hardware.max_step=0.3"],
             "hardware: max_step=0.3 rad is more than an XM430 can turn in one control period (4.8 rad/s",
         ),
+        (
+            DEPLOY,
+            ["d.task.action_scale=0.15"],
+            "task.action_scale=0.15 rad is more than hardware.max_step=0.1 rad: the arm would clip",
+        ),
         # settings past what a user could mean: minutes of CPU for nothing, or a failure much later
         (
             EXPLAIN,
@@ -739,8 +743,7 @@ def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_c
     # and runs 15 epochs (900 episodes): at 10 it failed start poses a few mrad off home (docs/benchmarks.md)
     import dataclasses
 
-    from lever_flow.envs.task import TaskConfig
-
+    from envs.task import TaskConfig
     from lever_flow.agent.config import AgentConfig, CollectorConfig
     from lever_flow.workflow.loader import load_workflow
 
@@ -947,8 +950,7 @@ def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_i
 def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as_mlflow_logged_it(
     tmp_path, monkeypatch
 ):
-    from lever_flow.envs.pybullet_sim import LeverPyBulletEnv
-
+    from envs.pybullet_sim import LeverPyBulletEnv
     from lever_flow.workflow import engine
     from lever_flow.workflow.loader import load_workflow
     from lever_flow.workflow.stages import train as train_stage
@@ -977,33 +979,29 @@ def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as
     assert len(shares) > 3 and set(shares) == {logged} == {0.2}
 
 
-def test_deploy_and_explain_load_a_train_runs_logged_policy_model_and_a_checkpoint_only_of_older_runs(
+def test_deploy_and_explain_load_the_policy_model_a_train_run_logged_and_name_a_run_without_one(
     tmp_path, monkeypatch
 ):
+    from envs.task import REWARD_RANGE
     from lever_flow import tracking
     from lever_flow.agent.agent import Agent
-    from lever_flow.agent.checkpoint import save_checkpoint
     from lever_flow.agent.config import AgentConfig
-    from lever_flow.workflow import artefacts
+    from lever_flow.workflow import artefacts, registry
     from lever_flow.workflow.errors import WorkflowError
-    from lever_flow.workflow.stages.train import log_policy, logged_policy
+    from lever_flow.workflow.stages.train import log_policy
 
     monkeypatch.chdir(tmp_path)
     tracking.configure(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    agent = Agent(AgentConfig(hidden_sizes=(8,)), 19, 1, 4, 5)
+    agent = Agent(AgentConfig(hidden_sizes=(8,)), 19, 1, 4, 5, REWARD_RANGE)
     agent.observation_normalizer.update(torch.randn(40, 19) * 2 + 1)
     with mlflow.start_run() as current:  # what a train stage logs now: the model, and no checkpoint here
         log_policy(agent)
-    with mlflow.start_run() as older:  # a run from before the policy model carried the policy file
-        save_checkpoint(agent, tmp_path / "agent.pt")
-        mlflow.log_artifact(str(tmp_path / "agent.pt"), "checkpoint")
     with mlflow.start_run() as empty:
         pass
     logged = {a.path for a in mlflow.MlflowClient().list_artifacts(current.info.run_id)}
     assert artefacts.CHECKPOINT.split("/")[0] not in logged
     states = torch.randn(6, 20)
-    for run in (current, older):
-        policy = logged_policy(run.info.run_id, str(tmp_path / run.info.run_id))
-        assert torch.equal(policy(states), agent.state_policy()(states))
-    with pytest.raises(WorkflowError, match=f"train run {empty.info.run_id} has neither a policy model"):
-        logged_policy(empty.info.run_id, str(tmp_path / "empty"))
+    policy = registry.train_run_policy(current.info.run_id, str(tmp_path / "current"))
+    assert torch.equal(policy(states), agent.state_policy()(states))
+    with pytest.raises(WorkflowError, match=f"the policy of train run {empty.info.run_id}: "):
+        registry.train_run_policy(empty.info.run_id, str(tmp_path / "empty"))

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import time
 
-from lever_flow.envs.emulator import protocol2 as p2
-from lever_flow.envs.hardware import xm430
+from envs.emulator import protocol2 as p2
+from envs.hardware import xm430
 
 # registers the servo itself owns: a write to them is an access error
 _READ_ONLY = (

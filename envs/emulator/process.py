@@ -10,9 +10,9 @@ import sys
 import tempfile
 import threading
 
-from lever_flow.envs.hardware.errors import HardwareError
-from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.reality import NOMINAL
+from envs.hardware.errors import HardwareError
+from envs.hardware.robot import HardwareConfig
+from envs.reality import NOMINAL
 
 START_TIMEOUT = 60.0  # s for the emulator to load MuJoCo and open its ports
 

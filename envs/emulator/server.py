@@ -17,16 +17,17 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from lever_flow.envs.emulator import protocol2 as p2
-from lever_flow.envs.emulator.bus import Bus, Servo
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.lever_sensor import ADC_MAX, IDENTITY, LINE_PERIOD, angle_to_adc
-from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.kinematics import heading_to
-from lever_flow.envs.mujoco_sim import MuJoCoSim
-from lever_flow.envs.params import GRIPPER_CLOSED, GRIPPER_OPEN, HOME
-from lever_flow.envs.reality import NOMINAL, RealityProfile
-from lever_flow.envs.task import TaskConfig
+
+from envs.emulator import protocol2 as p2
+from envs.emulator.bus import Bus, Servo
+from envs.hardware import xm430
+from envs.hardware.lever_sensor import ADC_MAX, IDENTITY, LINE_PERIOD, angle_to_adc
+from envs.hardware.robot import HardwareConfig
+from envs.kinematics import heading_to
+from envs.mujoco_sim import MuJoCoSim
+from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN, HOME
+from envs.reality import NOMINAL, RealityProfile
+from envs.task import TaskConfig
 
 FAULT_KINDS = ("lever-silent", "lever-rail", "servo-error", "servo-silent")
 PARENT_CHECK_PERIOD = 0.2  # s between checks that the parent still lives (exit_with_parent)

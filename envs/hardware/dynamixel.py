@@ -14,8 +14,9 @@ import time
 import dynamixel_sdk as sdk
 import numpy as np
 import serial
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.errors import HardwareError, port_problem
+
+from envs.hardware import xm430
+from envs.hardware.errors import HardwareError, port_problem
 
 # A lost or late status packet happens on any bus (and on an emulator sharing busy CPUs): a sync read is
 # tried this many times before a servo counts as silent; at the SDK's 34 ms timeout that is ~0.1 s, two

@@ -11,8 +11,9 @@ import time
 from dataclasses import dataclass
 
 import serial
-from lever_flow.envs.hardware.errors import HardwareError, open_serial
-from lever_flow.envs.params import LEVER_LIMIT
+
+from envs.hardware.errors import HardwareError, open_serial
+from envs.params import LEVER_LIMIT
 
 IDENTITY = "ID,lever-flow-lever,1"
 IDENTIFY = b"?\n"

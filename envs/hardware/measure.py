@@ -14,14 +14,15 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.errors import HardwareError
-from lever_flow.envs.hardware.robot import LOWER, UPPER
-from lever_flow.envs.hardware.sim import HardwareSim
-from lever_flow.envs.kinematics import heading_to
-from lever_flow.envs.mujoco_sim import MuJoCoSim
-from lever_flow.envs.params import ARM_JOINT_NAMES, GRIPPER_OPEN, HOME
-from lever_flow.envs.reality import FTDI_LATENCY_TIMER, PROFILES, RealityProfile
+
+from envs.hardware import xm430
+from envs.hardware.errors import HardwareError
+from envs.hardware.robot import LOWER, UPPER
+from envs.hardware.sim import HardwareSim
+from envs.kinematics import heading_to
+from envs.mujoco_sim import MuJoCoSim
+from envs.params import ARM_JOINT_NAMES, GRIPPER_OPEN, HOME
+from envs.reality import FTDI_LATENCY_TIMER, PROFILES, RealityProfile
 
 STEP = 0.06  # rad: well under the step limit, well over the play in the gears
 SETTLE = 1.0  # s of holding the pose before each step: the walk home has settled by then

@@ -15,11 +15,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.dynamixel import DynamixelBus
-from lever_flow.envs.hardware.errors import HardwareError
-from lever_flow.envs.hardware.lever_sensor import ADC_MAX, LeverSensor
-from lever_flow.envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN, XM430_MAX_SPEED
+
+from envs.hardware import xm430
+from envs.hardware.dynamixel import DynamixelBus
+from envs.hardware.errors import HardwareError
+from envs.hardware.lever_sensor import ADC_MAX, LeverSensor
+from envs.params import ARM, ARM_JOINT_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN, XM430_MAX_SPEED
 
 
 @dataclass(frozen=True)

@@ -8,15 +8,16 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from lever_flow.envs.hardware import xm430
-from lever_flow.envs.hardware.errors import HardwareError
-from lever_flow.envs.hardware.robot import HardwareConfig, Robot, RobotState
-from lever_flow.envs.kinematics import forward_kinematics
-from lever_flow.envs.lever_env import LeverEnv
-from lever_flow.envs.params import GRIPPER_OPEN, HOME, START_POSE_TOLERANCE
-from lever_flow.envs.randomization import Dynamics
-from lever_flow.envs.sim import SimState
-from lever_flow.envs.task import TaskConfig
+
+from envs.hardware import xm430
+from envs.hardware.errors import HardwareError
+from envs.hardware.robot import HardwareConfig, Robot, RobotState
+from envs.kinematics import forward_kinematics
+from envs.lever_env import LeverEnv
+from envs.params import GRIPPER_OPEN, HOME, START_POSE_TOLERANCE
+from envs.randomization import Dynamics
+from envs.sim import SimState
+from envs.task import TaskConfig
 
 POSE_TIMEOUT = 20.0  # s to reach a start pose before giving up
 GRIPPER_SETTLE = 0.3  # s for the gripper after the arm is in place

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from lever_flow.envs.params import ARM_JOINT_NAMES
+from envs.params import ARM_JOINT_NAMES
 
 MODEL_NUMBER = 1020
 # The OpenMANIPULATOR-X bus: joint1..joint4, then the gripper.

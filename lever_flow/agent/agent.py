@@ -40,9 +40,15 @@ class Agent:
     """Networks, normalisers, loss, optimisers, replay and counters: everything training needs to resume."""
 
     def __init__(
-        self, config: AgentConfig, observation_size: int, goal_size: int, action_size: int, horizon: int
+        self,
+        config: AgentConfig,
+        observation_size: int,
+        goal_size: int,
+        action_size: int,
+        horizon: int,
+        reward_range: tuple[float, float],
     ):
-        self.config, self.horizon = config, horizon
+        self.config, self.horizon, self.reward_range = config, horizon, reward_range
         self.observation_size, self.goal_size, self.action_size = observation_size, goal_size, action_size
         self.observation_normalizer = Normalizer(observation_size, config.norm_clip, config.norm_eps)
         self.goal_normalizer = Normalizer(goal_size, config.norm_clip, config.norm_eps)
@@ -55,10 +61,10 @@ class Agent:
             self.critic, in_keys=["observation", "desired_goal", "action"], out_keys=["state_action_value"]
         )
         if config.algorithm == "td3":
-            self.loss = HERTD3Loss(actor_module, critic_module, config)
+            self.loss = HERTD3Loss(actor_module, critic_module, config, reward_range)
             critic_params = self.loss.qvalue_network_params
         else:
-            self.loss = HERDDPGLoss(actor_module, critic_module, config)
+            self.loss = HERDDPGLoss(actor_module, critic_module, config, reward_range)
             critic_params = self.loss.value_network_params
         self.target_updater = SoftUpdate(self.loss, eps=config.polyak)
         self.actor_optimizer = adam(self.loss.actor_network_params.values(True, True), config.lr_actor)
@@ -178,7 +184,19 @@ def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
         spaces["desired_goal"].shape[0],
         env.action_space.shape[0],
         env.unwrapped.horizon,
+        reward_range_of(env),
     )
+
+
+def reward_range_of(env: gym.Env) -> tuple[float, float]:
+    """The (lowest, highest) reward a goal env declares it gives (``reward_range``): the value targets'
+    bounds come from it."""
+    declared = getattr(env.unwrapped, "reward_range", None)
+    if declared is None or len(declared) != 2 or not -math.inf < declared[0] <= declared[1] < math.inf:
+        raise ValueError(
+            f"{type(env.unwrapped).__name__}: reward_range={declared!r}: declare (lowest, highest)"
+        )
+    return float(declared[0]), float(declared[1])
 
 
 def make_replay(agent: Agent, env: gym.Env, size: int | None = None) -> HindsightReplayBuffer:

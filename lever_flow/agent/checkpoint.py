@@ -5,6 +5,7 @@ the policy saved alone (``save_policy``), as the logged policy model carries it.
 from __future__ import annotations
 
 import io
+import math
 import os
 import pickle
 import random
@@ -27,7 +28,7 @@ class CheckpointError(ValueError):
     """A file that is not a lever-flow checkpoint."""
 
 
-CHECKPOINT_KEYS = ("config", "sizes", "loss", "observation_normalizer", "goal_normalizer")
+CHECKPOINT_KEYS = ("config", "sizes", "reward_range", "loss", "observation_normalizer", "goal_normalizer")
 POLICY_KEYS = ("config", "sizes", "policy")  # a policy file's (``save_policy``)
 
 
@@ -41,10 +42,8 @@ def read_checkpoint(path: str | Path, keys: tuple[str, ...] = CHECKPOINT_KEYS) -
     except pickle.UnpicklingError as error:
         if "Unsupported global" not in str(error):  # not a pickle of objects: not a checkpoint at all
             raise CheckpointError(f"{path}: not a lever-flow checkpoint (UnpicklingError)") from None
-        # objects beyond tensors and plain values: planted, or written before checkpoints were plain
-        raise CheckpointError(
-            f"{path}: holds objects other than tensors and plain values, which are not loaded (a checkpoint "
-            "written by lever-flow before 2026-12-17 does too: train it again to re-create it)"
+        raise CheckpointError(  # lever-flow writes tensors and plain values only: the rest was planted
+            f"{path}: holds objects other than tensors and plain values, which are not loaded"
         ) from None
     except Exception as error:  # the unpickler fails on other files with whatever it met first
         raise CheckpointError(f"{path}: not a lever-flow checkpoint ({type(error).__name__})") from None
@@ -91,6 +90,7 @@ def checkpoint_state(agent: Agent, include_replay: bool = False) -> dict:
     state = {
         "config": asdict(agent.config),
         "sizes": (agent.observation_size, agent.goal_size, agent.action_size, agent.horizon),
+        "reward_range": agent.reward_range,
         "loss": agent.loss.state_dict(),  # actor, critic and their targets
         "observation_normalizer": agent.observation_normalizer.state_dict(),
         "goal_normalizer": agent.goal_normalizer.state_dict(),
@@ -155,7 +155,9 @@ def save_checkpoint(agent: Agent, path: str | Path, include_replay: bool = False
 def load_agent(path: str | Path, config: AgentConfig | None = None) -> Agent:
     """The agent a checkpoint saved, to train on: it resumes the random generators of the process too."""
     state = read_checkpoint(path)
-    agent = Agent(config or _saved_config(state, path), *_saved_sizes(state, path))
+    agent = Agent(
+        config or _saved_config(state, path), *_saved_sizes(state, path), _saved_reward_range(state, path)
+    )
     restore(agent, state)
     return agent
 
@@ -166,8 +168,10 @@ def _saved_config(state: dict, path: str | Path = "the checkpoint") -> AgentConf
     config = state["config"]
     if not isinstance(config, dict):
         raise CheckpointError(f"{path}: config is {type(config).__name__}, not the agent's settings")
-    # a checkpoint saved before grasp_start_probability moved to the task's config still holds it
-    saved = {k: v for k, v in config.items() if k in AGENT_SETTINGS}
+    unknown = sorted(str(key) for key in config if key not in AGENT_SETTINGS)
+    if unknown:
+        raise CheckpointError(f"{path}: config has settings the agent does not know: {', '.join(unknown)}")
+    saved = dict(config)
     if not isinstance(saved.get("hidden_sizes"), (list, tuple)):
         raise CheckpointError(
             f"{path}: config.hidden_sizes={saved.get('hidden_sizes')!r} is not a list of sizes"
@@ -196,6 +200,19 @@ def _saved_sizes(state: dict, path: str | Path) -> tuple[int, int, int, int]:
     return tuple(sizes)
 
 
+def _saved_reward_range(state: dict, path: str | Path) -> tuple[float, float]:
+    """(lowest, highest) reward of the env a checkpoint trained on, checked as ``_saved_config``."""
+    saved = state["reward_range"]
+    if not (
+        isinstance(saved, (list, tuple))
+        and len(saved) == 2
+        and all(type(r) is float and math.isfinite(r) for r in saved)
+        and saved[0] <= saved[1]
+    ):
+        raise CheckpointError(f"{path}: reward_range={saved!r}: expected (lowest, highest), finite numbers")
+    return tuple(saved)
+
+
 def save_policy(agent: Agent, path: str | Path) -> None:
     """The policy artefact alone, as tensors and plain values: the agent's settings and sizes and the
     ``StatePolicy``'s weights and normaliser statistics (no critic, optimisers or replay)."""
@@ -215,7 +232,7 @@ def load_policy(path: str | Path) -> StatePolicy:
     config, sizes = _saved_config(state, path), _saved_sizes(state, path)
     with torch.random.fork_rng(devices=[]):
         if whole:
-            agent = Agent(config, *sizes)
+            agent = Agent(config, *sizes, _saved_reward_range(state, path))
         else:
             observation_size, goal_size, action_size, _ = sizes
             policy = make_state_policy(
@@ -249,15 +266,23 @@ def fine_tune_agent(path: str | Path, config: AgentConfig) -> Agent:
     ``previous_actions`` than the checkpoint's, the new inputs start with zero weights: the fine-tune
     starts from the very policy it was given."""
     state = read_checkpoint(path)
-    saved = _saved_config(state, path).previous_actions
+    saved_config = _saved_config(state, path)
+    saved = saved_config.previous_actions
     if config.previous_actions < saved:
-        raise ValueError(
+        raise CheckpointError(
             f"{path}: previous_actions={config.previous_actions}: the checkpoint's policy reads its last "
             f"{saved} actions; a fine-tune may add to its memory, not take from it"
         )
+    if config.algorithm != saved_config.algorithm:  # TD3's twin critics have no DDPG weights to start from
+        raise CheckpointError(
+            f"{path}: algorithm={config.algorithm}: the checkpoint was trained with "
+            f"{saved_config.algorithm}, whose critics it cannot start from; fine-tune with "
+            f"algorithm: {saved_config.algorithm}"
+        )
     observation_size, goal_size, action_size, horizon = _saved_sizes(state, path)
     added = (config.previous_actions - saved) * action_size
-    agent = Agent(config, observation_size + added, goal_size, action_size, horizon)
+    reward_range = _saved_reward_range(state, path)
+    agent = Agent(config, observation_size + added, goal_size, action_size, horizon, reward_range)
     agent.load_networks(history.with_inputs(state, observation_size, added) if added else state)
     if config.upstream_replay_share > 0:
         if "replay" not in state:

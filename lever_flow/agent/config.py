@@ -174,11 +174,6 @@ class AgentConfig:
     def cycles_per_epoch(self) -> int:
         return self.episodes_per_epoch // self.episodes_per_cycle
 
-    @property
-    def target_clip(self) -> tuple[float, float]:
-        """Returns of the sparse -1/0 reward lie in [-1/(1-gamma), 0]."""
-        return -1.0 / (1.0 - self.gamma), 0.0
-
 
 @dataclass(frozen=True)
 class CollectorConfig:

@@ -47,8 +47,14 @@ def action_penalty(action: torch.Tensor, l2: tuple[float, float]) -> torch.Tenso
     return (weights * action.square()).mean()
 
 
+def target_clip(gamma: float, reward_range: tuple[float, float]) -> tuple[float, float]:
+    """Where discounted returns of rewards in ``reward_range`` lie: [-1/(1-gamma), 0] for a -1/0 reward."""
+    low, high = reward_range
+    return min(low, low / (1.0 - gamma)), max(high, high / (1.0 - gamma))
+
+
 class ClippedTD0Estimator(TD0Estimator):
-    """r + gamma Q'(s', a'), clipped to ``target_clip``: returns of a -1/0 reward lie in [-1/(1-gamma), 0]."""
+    """r + gamma Q'(s', a'), clipped to ``target_clip``: the returns the reward's range allows."""
 
     def __init__(self, *, target_clip: tuple[float, float], **kwargs):
         super().__init__(**kwargs)
@@ -61,9 +67,9 @@ class ClippedTD0Estimator(TD0Estimator):
         return estimate.clamp(*self.target_clip)
 
 
-def _clipped_estimator(loss, value_network, config: AgentConfig) -> None:
+def _clipped_estimator(loss, value_network, config: AgentConfig, reward_range: tuple[float, float]) -> None:
     estimator = ClippedTD0Estimator(
-        gamma=config.gamma, value_network=value_network, target_clip=config.target_clip
+        gamma=config.gamma, value_network=value_network, target_clip=target_clip(config.gamma, reward_range)
     )
     keys = loss.tensor_keys
     estimator.set_keys(
@@ -93,9 +99,15 @@ class HERDDPGLoss(DDPGLoss):
 
     value_loss_key = "loss_value"
 
-    def __init__(self, actor: TensorDictModule, critic: TensorDictModule, config: AgentConfig):
+    def __init__(
+        self,
+        actor: TensorDictModule,
+        critic: TensorDictModule,
+        config: AgentConfig,
+        reward_range: tuple[float, float],
+    ):
         super().__init__(actor, critic, delay_actor=True, delay_value=True)
-        _clipped_estimator(self, self.actor_critic, config)
+        _clipped_estimator(self, self.actor_critic, config, reward_range)
         self.action_l2 = (config.action_l2, config.gripper_action_l2)
         self.bc_weight, self.q_filter = config.demonstrations.bc_weight, config.demonstrations.q_filter
         # held in a tuple so that they are not registered: their parameters are the loss's target buffers.
@@ -174,7 +186,13 @@ class HERTD3Loss(TD3Loss):
 
     value_loss_key = "loss_qvalue"
 
-    def __init__(self, actor: TensorDictModule, critic: TensorDictModule, config: AgentConfig):
+    def __init__(
+        self,
+        actor: TensorDictModule,
+        critic: TensorDictModule,
+        config: AgentConfig,
+        reward_range: tuple[float, float],
+    ):
         super().__init__(
             actor,
             critic,
@@ -183,7 +201,7 @@ class HERTD3Loss(TD3Loss):
             noise_clip=config.td3_noise_clip,
             loss_function="l2",
         )
-        _clipped_estimator(self, None, config)
+        _clipped_estimator(self, None, config, reward_range)
         self.action_l2 = (config.action_l2, config.gripper_action_l2)
         self.bc_weight, self.q_filter = config.demonstrations.bc_weight, config.demonstrations.q_filter
 

@@ -19,9 +19,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
+from envs.oracle import OracleController
+from envs.task import success
 from lever_flow.agent.goal_env_batch import GoalEnvBatch
 from lever_flow.agent.her import TRANSITION_KEYS
-from lever_flow.envs.oracle import OracleController
 
 EPISODES_PREFIX = "episodes."  # + the TensorDict key, dotted: an array [episodes, horizon, ...]
 SUMMARY_ARRAYS = ("seeds", "starts", "final_errors", "successes")  # one entry per episode
@@ -114,7 +115,7 @@ def record(make_env: Callable[[], gym.Env], seeds: Sequence[int], *, progress: b
             error = float((last.get(("next", "achieved_goal")) - last.get(("next", "desired_goal"))).abs()[0])
             starts.append(lever_env.episode.start)
             errors.append(error)
-            successes.append(error < task.success_threshold)
+            successes.append(bool(success(error, task.success_threshold)))
             bar.set_postfix(success=f"{np.mean(successes):.2f}")
     finally:
         bar.close()

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure  # the object API: no pyplot state, no GUI backend
 
-from lever_flow.envs import kinematics
-from lever_flow.envs.params import GRIPPER_CLOSED, GRIPPER_OPEN
-from lever_flow.envs.task import ACTION_NAMES, STATE_NAMES
+from envs import kinematics
+from envs.params import GRIPPER_CLOSED, GRIPPER_OPEN
+from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.episodes.record import EpisodeRecord
 
 GRIPPER = ACTION_NAMES.index("gripper")  # >= 0 opens, < 0 closes

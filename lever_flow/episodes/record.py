@@ -13,9 +13,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lever_flow.envs.kinematics import heading_to
-from lever_flow.envs.lever_env import LeverEnv
-from lever_flow.envs.task import ACTION_NAMES, START_KINDS, STATE_NAMES, handle_position
+from envs.kinematics import heading_to
+from envs.lever_env import LeverEnv
+from envs.task import (
+    ACTION_NAMES,
+    START_KINDS,
+    STATE_NAMES,
+    TaskConfig,
+    handle_position,
+    success,
+)
 
 if TYPE_CHECKING:  # torch only where a policy runs: reading records (`lever-flow runs`, `view`) needs none
     import torch
@@ -29,6 +36,19 @@ LEVER_BASE = slice(STATE_NAMES.index("lever_x"), STATE_NAMES.index("lever_z") + 
 EE_MINUS_LEVER = slice(STATE_NAMES.index("ee_minus_lever_x"), STATE_NAMES.index("ee_minus_lever_z") + 1)
 
 
+# what a saved record holds
+RECORD_FIELDS = (
+    "states",
+    "actions",
+    "rewards",
+    "end_effector",
+    "times",
+    "lever_errors",
+    "options",
+    "threshold",
+)
+
+
 @dataclass
 class EpisodeRecord:
     """Per-step arrays of one episode. ``states[t]`` is the 20-dim state (docs/spec.md) the policy saw before
@@ -39,19 +59,16 @@ class EpisodeRecord:
     rewards: np.ndarray  # (T,) float32
     end_effector: np.ndarray  # (T + 1, 3) end-effector position in the robot base frame, m
     times: np.ndarray  # (T + 1,) s since the episode started (wall clock on hardware)
-    options: dict = field(default_factory=dict)  # the reset options that fixed the initial conditions
-    threshold: float = 0.025  # rad: the task's success threshold
     # (T + 1,) |lever angle - goal| as the env measured it (its info's lever_angle_error: the angle without
-    # the observation noise the states carry under randomisation), rad; None for a record saved before
-    lever_errors: np.ndarray | None = None
+    # the observation noise the states carry under randomisation), rad: what success is judged by
+    lever_errors: np.ndarray
+    options: dict = field(default_factory=dict)  # the reset options that fixed the initial conditions
+    threshold: float = TaskConfig.success_threshold  # rad
 
     @property
     def errors(self) -> np.ndarray:
-        """|lever angle - goal| at every state, rad: what the env judges success by (the states' own angle,
-        for records saved before the env's was kept). Success, reaching and near misses all read this."""
-        if self.lever_errors is not None:
-            return self.lever_errors
-        return np.abs(self.states[:, LEVER_ANGLE] - self.states[:, GOAL_ANGLE])
+        """|lever angle - goal| at every state, rad: success, reaching and near misses all read this."""
+        return self.lever_errors
 
     @property
     def final_error(self) -> float:
@@ -60,12 +77,12 @@ class EpisodeRecord:
     @property
     def success(self) -> bool:
         """The task's success: within the threshold at the episode's last step."""
-        return self.final_error < self.threshold
+        return bool(success(self.final_error, self.threshold))
 
     @property
     def reached(self) -> bool:
         """Whether the lever was within the threshold of its goal at any step (if not at the last)."""
-        return bool(np.any(self.errors < self.threshold))
+        return bool(np.any(success(self.errors, self.threshold)))
 
     @property
     def near_miss(self) -> bool:
@@ -94,14 +111,19 @@ class EpisodeRecord:
             times=self.times,
             options=json.dumps(plain_json(self.options)),
             threshold=self.threshold,
-            **({"lever_errors": self.lever_errors} if self.lever_errors is not None else {}),
+            lever_errors=self.lever_errors,
             state_names=np.array(STATE_NAMES),
             action_names=np.array(ACTION_NAMES),
         )
 
     @classmethod
     def load(cls, path: str | Path) -> EpisodeRecord:
+        """The record ``save`` wrote to ``path`` (arrays only: nothing in it is unpickled); ValueError naming
+        the file and what it lacks if it is not one."""
         with np.load(path) as data:
+            missing = [name for name in RECORD_FIELDS if name not in data]
+            if missing:
+                raise ValueError(f"{path}: not an episode record (it has no {', '.join(missing)})")
             return cls(
                 states=data["states"],
                 actions=data["actions"],
@@ -110,7 +132,7 @@ class EpisodeRecord:
                 times=data["times"],
                 options=json.loads(str(data["options"])),
                 threshold=float(data["threshold"]),
-                lever_errors=data["lever_errors"] if "lever_errors" in data else None,
+                lever_errors=data["lever_errors"],
             )
 
 

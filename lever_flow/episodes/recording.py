@@ -16,10 +16,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.urdf import UrdfTree
 
-from lever_flow.envs.kinematics import heading_to
-from lever_flow.envs.params import LEVER, LEVER_PIVOT_HEIGHT, LEVER_STICK_WIDTH
-from lever_flow.envs.task import ACTION_NAMES, STATE_NAMES, handle_position
-from lever_flow.envs.urdf import ARM_URDF, LEVER_URDF
+from envs.kinematics import heading_to
+from envs.params import LEVER, LEVER_PIVOT_HEIGHT, LEVER_STICK_WIDTH
+from envs.task import ACTION_NAMES, STATE_NAMES, handle_position
+from envs.urdf import ARM_URDF, LEVER_URDF
 from lever_flow.episodes.record import GOAL_ANGLE, LEVER_ANGLE, LEVER_BASE, EpisodeRecord
 
 RERUN_APP_ID = "lever-flow"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import tempfile
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import mlflow
 import pandas as pd
 from mlflow.data.pandas_dataset import PandasDataset
 
-from lever_flow.envs.task import ACTION_NAMES, STATE_NAMES
+from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.episodes.files import (
     EPISODES_INDEX,
     RECORDINGS_DIR,
@@ -48,19 +49,20 @@ def initial_conditions_table(records: list[EpisodeRecord]) -> list[dict]:
 
 
 def episodes_dataset(records: list[EpisodeRecord], name: str) -> PandasDataset:
-    """Which episodes ``records`` are, as an MLflow dataset named ``name``: per episode the seed that drew
-    it (if one did), how it started, the lever base and the start and goal angles."""
+    """Which episodes ``records`` are, as an MLflow dataset named ``name``: per episode (the rows, in order)
+    the seed that drew it, how it started, the lever base and the start and goal angles. A seed is a number
+    that may be missing (initial conditions given, not drawn): a double, NaN then, as MLflow's schemas
+    declare such a column."""
     rows = [
         {
-            "episode": i,
-            "seed": r.options.get("seed", -1),  # -1: the initial conditions were given, not drawn
+            "seed": float(r.options.get("seed", math.nan)),
             "start": r.options.get("start", ""),
             "lever_x": float(r.states[0, LEVER_BASE][0]),
             "lever_y": float(r.states[0, LEVER_BASE][1]),
             "lever_angle": float(r.states[0, LEVER_ANGLE]),
             "goal": float(r.states[0, GOAL_ANGLE]),
         }
-        for i, r in enumerate(records)
+        for r in records
     ]
     return mlflow.data.from_pandas(pd.DataFrame(rows), name=name)
 

@@ -16,8 +16,8 @@ import torch
 from scipy.stats import spearmanr
 from torch import nn
 
+from envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.agent.networks import StatePolicy
-from lever_flow.envs.task import ACTION_NAMES, STATE_NAMES
 from lever_flow.explain.config import Masker
 
 # shap's numba kernels compile for ~6 s in every process that explains, and at our sizes (a 100-step episode,

@@ -6,13 +6,12 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, is_dataclass
+from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 
 import mlflow
-from mlflow.entities import RunStatus
 
-from lever_flow import owners, stopping, threads, tracking
+from lever_flow import owners, source, threads, tracking
 from lever_flow.tracking import ERROR_TAG
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError, error_line
@@ -133,36 +132,93 @@ def run_workflow(
     for name in (*force, *([only] if only else [])):
         if name not in workflow.stages:
             raise WorkflowError(f"no stage {name!r} in {loaded.path} (stages: {', '.join(workflow.stages)})")
-    order = workflow.order()
     tracking.configure(tracking_uri, existing=resume_run_id is not None)
-    done: dict[str, str] = {}
-    if resume_run_id is not None:
-        _check_not_running(_workflow_run(resume_run_id, workflow.name))
-        _check_unchanged(loaded, resume_run_id, only)
-        done = finished_stages(resume_run_id)
-        if only is not None:
-            missing = [need for need in workflow.stages[only].needs if need not in done]
-            if missing:
-                raise WorkflowError(
-                    f"stage {only!r} needs {missing[0]!r}, which has no finished run in "
-                    f"workflow run {resume_run_id}"
-                )
-        to_run = [only] if only is not None else [name for name in order if name not in done]
-        for name in to_run:  # the artefacts these stages will start from must be there
-            for need in workflow.stages[name].needs:
-                if need in done:
-                    check_output(Upstream(need, workflow.stages[need].kind, done[need]))
+    done = _finished_before(loaded, resume_run_id, only) if resume_run_id is not None else {}
     # refuse before any run exists, not half-way through; after the checks above, which answer in a
     # second without the runners' imports (torch, TorchRL, SHAP: seconds more)
-    for name in order if only is None else [only]:
+    for name in workflow.order() if only is None else [only]:
         _stage_runner(workflow.stages[name].kind)
-    experiment_id = tracking.experiment_id(workflow.name, workflow.description)
-    code = tracking.code_version()
-    outcomes: dict[str, StageOutcome] = {}
-    hashes: dict[str, str] = {}
-    if only is not None:  # a stage run added to a workflow run that another command started: its record
-        parent = mlflow.get_run(resume_run_id)  # (status, error) stays as it is; nothing opens it
-    elif resume_run_id is not None:
+    run = _Pass(loaded, tracking.experiment_id(workflow.name, workflow.description), echo)
+    parent = _open_workflow_run(run, resume_run_id, only, tags)
+    try:
+        # the runs this process opened: the stage's, and the workflow run's unless it only added a stage
+        with tracking.ending_runs(run.describe):
+            if resume_run_id is None:  # what --resume and `stage` run again
+                mlflow.log_text(dump_workflow(loaded.document), artefacts.WORKFLOW)
+            for name in workflow.order():
+                run.hashes[name] = _stage_key(run, name)
+                runs_now = name == only if only is not None else (name not in done or name in force)
+                if runs_now:
+                    _run_stage(run, name, parent.info.run_id, reuse=name not in force and name != only)
+                elif name in done:  # its finished run is what the stages after it start from
+                    run.outcomes[name] = StageOutcome(name, done[name], True, {})
+                    if only is None:
+                        echo(f"{name}: finished earlier in this workflow run (run {done[name]})")
+            if resume_run_id is not None and only is None and ERROR_TAG in parent.data.tags:
+                # resumed to its end: no error
+                mlflow.MlflowClient().delete_tag(parent.info.run_id, ERROR_TAG)
+    except KeyboardInterrupt:
+        raise Interrupted(parent.info.run_id, run.current, workflow_marked=only is None) from None
+    except (WorkflowError, OSError) as error:
+        raise StageFailed(run.describe(error), parent.info.run_id, run.current) from None
+    return parent.info.run_id
+
+
+@dataclass
+class _Pass:
+    """One command's pass over a workflow's stages: what they share, and the stage that is running."""
+
+    loaded: LoadedWorkflow
+    experiment_id: str
+    echo: Callable[[str], None]
+    commit: str = field(default_factory=lambda: tracking.code_version())  # provenance, for the UI
+    code: str = field(default_factory=lambda: source.source_hash())  # what a cache key holds
+    outcomes: dict[str, StageOutcome] = field(default_factory=dict)
+    hashes: dict[str, str] = field(default_factory=dict)
+    current: str | None = None
+
+    def describe(self, error: BaseException) -> str:
+        """The error's line for the runs' record; a store or disk that failed says which stage met it."""
+        line = error_line(error)
+        if not isinstance(error, OSError):
+            return line
+        return (
+            f"stage {self.current}: {line}"
+            if self.current
+            else f"workflow {self.loaded.workflow.name}: {line}"
+        )
+
+
+def _finished_before(loaded: LoadedWorkflow, resume_run_id: str, only: str | None) -> dict[str, str]:
+    """The stages workflow run ``resume_run_id`` finished (name -> run id), once it is checked that it can
+    be resumed as ``loaded`` (``only``: that stage alone) and that what the stages to run start from is
+    there."""
+    workflow = loaded.workflow
+    _check_not_running(_workflow_run(resume_run_id, workflow.name))
+    _check_unchanged(loaded, resume_run_id, only)
+    done = finished_stages(resume_run_id)
+    if only is not None:
+        missing = [need for need in workflow.stages[only].needs if need not in done]
+        if missing:
+            raise WorkflowError(
+                f"stage {only!r} needs {missing[0]!r}, which has no finished run in workflow run "
+                f"{resume_run_id}"
+            )
+    to_run = [only] if only is not None else [name for name in workflow.order() if name not in done]
+    for name in to_run:  # the artefacts these stages will start from must be there
+        for need in workflow.stages[name].needs:
+            if need in done:
+                check_output(Upstream(need, workflow.stages[need].kind, done[need]))
+    return done
+
+
+def _open_workflow_run(run: _Pass, resume_run_id: str | None, only: str | None, tags: dict[str, str] | None):
+    """The workflow run the stage runs go under: a new one, the one resumed (claimed for this process), or,
+    for ``only``, the given one as it is (a stage run added to a run that another command started keeps
+    that run's record, status and error, as it was: nothing opens it)."""
+    if only is not None:
+        return mlflow.get_run(resume_run_id)
+    if resume_run_id is not None:
         if not owners.claim(resume_run_id):  # another command resumed it since the check above
             raise WorkflowError(
                 f"workflow run {resume_run_id} is being resumed by another command "
@@ -170,95 +226,80 @@ def run_workflow(
             )
         parent = mlflow.start_run(run_id=resume_run_id)
         mlflow.set_tags(owners.owner_tags())  # this process runs it now (on a tracking server: claim did not)
+        return parent
+    workflow = run.loaded.workflow
+    return mlflow.start_run(
+        experiment_id=run.experiment_id,
+        run_name=workflow.name,
+        tags={
+            tracking.tag("workflow"): workflow.name,
+            tracking.tag("file"): str(run.loaded.path),
+            "mlflow.source.git.commit": run.commit,
+            tracking.SOURCE_HASH_TAG: run.code,
+            "mlflow.source.name": "lever-flow run",
+            **owners.owner_tags(),
+            **(tags or {}),
+        },
+    )
+
+
+def _stage_key(run: _Pass, name: str) -> str:
+    """The cache key of stage ``name``, once the stages before it have theirs."""
+    workflow = run.loaded.workflow
+    stage = workflow.stages[name]
+    # a hardware stage's results are new every run: what depends on them is keyed by that run
+    inputs = [
+        run.outcomes[n].run_id
+        if KINDS[workflow.stages[n].kind].hardware and n in run.outcomes
+        else run.hashes[n]
+        for n in stage.needs
+    ]
+    return stage_hash(stage.kind, run.loaded.stage_params(name), inputs, run.code)
+
+
+def _run_stage(run: _Pass, name: str, parent_run_id: str, *, reuse: bool) -> None:
+    """Stage ``name`` in a child run of its own: taken from an earlier run with the same key if ``reuse``
+    finds one (never a hardware stage's), else run."""
+    workflow = run.loaded.workflow
+    stage, params = workflow.stages[name], run.loaded.stage_params(name)
+    kind = KINDS[stage.kind]
+    cached = _cached_run(run.experiment_id, name, run.hashes[name]) if reuse and not kind.hardware else None
+    tags = {
+        tracking.tag("stage"): name,
+        tracking.tag("kind"): stage.kind,
+        tracking.tag("config_hash"): run.hashes[name],
+        "mlflow.source.git.commit": run.commit,
+        tracking.SOURCE_HASH_TAG: run.code,
+        **owners.owner_tags(),
+    }
+    # not `with`: it would mark the run FAILED on Ctrl-C too; ending_runs ends it with the workflow run
+    run.current = name
+    # with MLflow's system metrics (CPU, memory) of the runs that compute: a slow one says why
+    child = mlflow.start_run(
+        experiment_id=run.experiment_id,
+        run_name=name,
+        nested=True,
+        parent_run_id=parent_run_id,
+        tags=tags,
+        log_system_metrics=cached is None,
+    )
+    mlflow.log_params(tracking.flatten(_plain(params), name))
+    upstream = [Upstream(n, workflow.stages[n].kind, run.outcomes[n].run_id) for n in stage.needs]
+    for need in upstream:  # lineage: which run each input came from
+        mlflow.set_tag(tracking.tag(f"upstream.{need.stage}"), need.run_id)
+    if cached is not None:
+        mlflow.set_tag(tracking.tag("cached_from"), cached)
+        run.echo(f"{name}: cached (run {cached})")
+        run.outcomes[name] = StageOutcome(name, cached, True, mlflow.get_run(cached).data.metrics)
     else:
-        parent = mlflow.start_run(
-            experiment_id=experiment_id,
-            run_name=workflow.name,
-            tags={
-                tracking.tag("workflow"): workflow.name,
-                tracking.tag("file"): str(loaded.path),
-                "mlflow.source.git.commit": code,
-                "mlflow.source.name": "lever-flow run",
-                **owners.owner_tags(),
-                **(tags or {}),
-            },
-        )
-    current = None  # the stage running
-    try:
-        if resume_run_id is None:
-            mlflow.log_text(dump_workflow(loaded.document), artefacts.WORKFLOW)
-        for name in order:
-            stage = workflow.stages[name]
-            params = loaded.stage_params(name)
-            # a hardware stage's results are new every run: what depends on them is keyed by that run
-            inputs = [
-                outcomes[n].run_id if KINDS[workflow.stages[n].kind].hardware and n in outcomes else hashes[n]
-                for n in stage.needs
-            ]
-            hashes[name] = stage_hash(stage.kind, params, inputs, code)
-            keep = name in done and name not in force and name != only
-            if keep or (only is not None and name != only):
-                if name in done:
-                    outcomes[name] = StageOutcome(name, done[name], True, {})
-                    if only is None:
-                        echo(f"{name}: finished earlier in this workflow run (run {done[name]})")
-                continue
-            tags = {
-                tracking.tag("stage"): name,
-                tracking.tag("kind"): stage.kind,
-                tracking.tag("config_hash"): hashes[name],
-                "mlflow.source.git.commit": code,
-                **owners.owner_tags(),
-            }
-            upstream = [Upstream(n, workflow.stages[n].kind, outcomes[n].run_id) for n in stage.needs]
-            cached = None
-            if name not in force and name != only and not KINDS[stage.kind].hardware:
-                cached = _cached_run(experiment_id, name, hashes[name])
-            # not `with`: it would mark the run FAILED on Ctrl-C too; below, both end it as the parent
-            current, child = (
-                name,
-                # with MLflow's system metrics (CPU, memory) of the runs that compute: a slow one says why
-                mlflow.start_run(
-                    experiment_id=experiment_id,
-                    run_name=name,
-                    nested=True,
-                    parent_run_id=parent.info.run_id,
-                    tags=tags,
-                    log_system_metrics=cached is None,
-                ),
-            )
-            mlflow.log_params(tracking.flatten(_plain(params), name))
-            for need in upstream:  # lineage: which run each input came from
-                mlflow.set_tag(tracking.tag(f"upstream.{need.stage}"), need.run_id)
-            if cached is not None:
-                mlflow.set_tag(tracking.tag("cached_from"), cached)
-                echo(f"{name}: cached (run {cached})")
-                outcomes[name] = StageOutcome(name, cached, True, mlflow.get_run(cached).data.metrics)
-            else:
-                echo(f"{name}: running ({stage.kind}, run {child.info.run_id})")
-                with threads.torch_threads(KINDS[stage.kind].torch_threads(params)) as count:
-                    mlflow.set_tag(tracking.TORCH_THREADS_TAG, str(count))
-                    metrics = _stage_runner(stage.kind)(params, upstream)
-                outcomes[name] = StageOutcome(name, child.info.run_id, False, metrics)
-                echo(f"{name}: done " + " ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
-            mlflow.end_run()
-            current = None
-        if resume_run_id is not None and only is None and ERROR_TAG in parent.data.tags:
-            mlflow.MlflowClient().delete_tag(parent.info.run_id, ERROR_TAG)  # resumed to its end: no error
-        mlflow.end_run()
-    except KeyboardInterrupt:
-        # the runs this process opened: the stage's, and the workflow run's unless it only added a stage
-        tracking.end_active_runs(RunStatus.to_string(RunStatus.KILLED), stopping.name())
-        raise Interrupted(parent.info.run_id, current, workflow_marked=only is None) from None
-    except BaseException as error:
-        line = error_line(error)
-        if isinstance(error, OSError):  # a store or disk that is full, read-only...: which stage met it
-            line = f"stage {current}: {line}" if current is not None else f"workflow {workflow.name}: {line}"
-        tracking.end_active_runs(RunStatus.to_string(RunStatus.FAILED), line)
-        if isinstance(error, (WorkflowError, OSError)):
-            raise StageFailed(line, parent.info.run_id, current) from None
-        raise
-    return parent.info.run_id
+        run.echo(f"{name}: running ({stage.kind}, run {child.info.run_id})")
+        with threads.torch_threads(kind.torch_threads(params)) as count:
+            mlflow.set_tag(tracking.TORCH_THREADS_TAG, str(count))
+            metrics = _stage_runner(stage.kind)(params, upstream)
+        run.outcomes[name] = StageOutcome(name, child.info.run_id, False, metrics)
+        run.echo(f"{name}: done " + " ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
+    mlflow.end_run()
+    run.current = None
 
 
 def _check_not_running(run) -> None:

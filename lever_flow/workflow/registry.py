@@ -29,7 +29,7 @@ def register_policy(model_uri: str, name: str, tags: dict[str, str]) -> str:
 def record_deployment(train_run_id: str, solved_every_episode: bool) -> str | None:
     """Say on the active (deploy) run which version of the train run's policy it ran, link that version
     back to it, and move the ``deployed`` alias to it (and ``champion``, if it solved every episode).
-    None for a train run logged before policies were registered."""
+    None for a train run whose policy is not registered."""
     registered = mlflow.get_run(train_run_id).data.tags.get(tracking.POLICY_VERSION_TAG)
     if registered is None:
         return None
@@ -67,14 +67,6 @@ def source_run(model_uri: str) -> str:
         raise WorkflowError(f"{model_uri}: {str(error).strip().splitlines()[0]}") from None
 
 
-def policy_file(model_uri: str, workdir: str) -> Path | None:
-    """The policy file the model ``model_uri`` carries, downloaded into ``workdir``; None for a model
-    logged before lever-flow kept it. ``MlflowException`` if there is no such model."""
-    model = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=workdir))
-    path = model / artefacts.POLICY_IN_MODEL
-    return path if path.is_file() else None
-
-
 def download_failure(error: Exception) -> str:
     """MLflow's download error in one line: the first file that failed and why (its own message lists them
     below a heading that names only the folder)."""
@@ -85,17 +77,25 @@ def download_failure(error: Exception) -> str:
     return lines[0] if lines else type(error).__name__
 
 
-def load_registered_policy(model_uri: str, workdir: str) -> StatePolicy:
-    """The policy of the model ``model_uri`` (as ``source_run`` takes it), from the policy file it carries."""
+def load_registered_policy(model_uri: str, workdir: str, what: str | None = None) -> StatePolicy:
+    """The policy of the logged or registered model ``model_uri`` (as ``source_run`` takes it), from the
+    policy file it carries, downloaded into ``workdir``; one line naming ``what`` (the model) if it is not
+    there or does not load."""
+    what = what or model_uri
     try:
-        path = policy_file(model_uri, workdir)
+        model = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=workdir))
     except mlflow.exceptions.MlflowException as error:
-        raise WorkflowError(f"{model_uri}: {download_failure(error)}") from None
-    if path is None:
-        raise WorkflowError(
-            f"{model_uri}: no {artefacts.POLICY_IN_MODEL} (a model logged before lever-flow kept it)"
-        )
+        raise WorkflowError(f"{what}: {download_failure(error)}") from None
+    path = model / artefacts.POLICY_IN_MODEL
+    if not path.is_file():
+        raise WorkflowError(f"{what}: the model has no {artefacts.POLICY_IN_MODEL}")
     try:
         return load_policy(path)
     except CheckpointError as error:  # damaged, or planted in a shared store
-        raise WorkflowError(f"{model_uri}: {error}") from None
+        raise WorkflowError(f"{what}: {error}") from None
+
+
+def train_run_policy(run_id: str, workdir: str) -> StatePolicy:
+    """The policy train run ``run_id`` logged as its MLflow model (what deploy and explain stages run)."""
+    uri = f"runs:/{run_id}/{artefacts.POLICY_MODEL}"
+    return load_registered_policy(uri, workdir, f"the policy of train run {run_id}")

@@ -21,13 +21,11 @@ from pydantic import (
     model_validator,
 )
 
-from lever_flow import store
-from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
-from lever_flow.envs import BACKENDS, check_randomization
-from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.reality import NOMINAL
-from lever_flow.envs.reality import profile as reality_profile
-from lever_flow.envs.task import (
+from envs import BACKENDS, check_randomization
+from envs.hardware.robot import HardwareConfig
+from envs.reality import NOMINAL
+from envs.reality import profile as reality_profile
+from envs.task import (
     ACTION_SIZE,
     OBSERVATION_SIZE,
     PAPER_TEST_EPISODES,
@@ -35,6 +33,8 @@ from lever_flow.envs.task import (
     sample_episode,
     validate_lever_position,
 )
+from lever_flow import store
+from lever_flow.agent.config import AgentConfig, CollectorConfig, DemonstrationConfig
 from lever_flow.explain.config import Masker
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.errors import KeyedValueError
@@ -156,7 +156,7 @@ class DeployParams(BaseModel):
     @classmethod
     def _faults(cls, faults: list[str]) -> list[str]:
         if faults:  # the emulator's module loads MuJoCo: only when there is a fault to check
-            from lever_flow.envs.emulator.server import Fault
+            from envs.emulator.server import Fault
 
             for fault in faults:
                 Fault.parse(fault)
@@ -181,7 +181,7 @@ class DeployParams(BaseModel):
         return hardware
 
     @model_validator(mode="after")
-    def _no_randomisation(self) -> DeployParams:
+    def _consistent(self) -> DeployParams:
         if self.task.randomization.enabled:
             raise ValueError("task.randomization cannot be enabled: the real world is not randomised")
         if self.emulator_faults and not self.emulate:
@@ -190,6 +190,12 @@ class DeployParams(BaseModel):
             self.hardware.check_control_period(self.task.control_period)
         except ValueError as error:
             raise ValueError(f"hardware: {error}") from None
+        if self.task.action_scale > self.hardware.max_step:  # the safety clamp must not reshape the policy
+            raise ValueError(
+                f"task.action_scale={self.task.action_scale} rad is more than hardware.max_step="
+                f"{self.hardware.max_step} rad: the arm would clip every step past it (lower action_scale, "
+                "or raise max_step)"
+            )
         return self
 
 

@@ -13,9 +13,9 @@ from mlflow.data.dataset_source import DatasetSource
 from mlflow.data.dataset_source_registry import register_dataset_source
 from mlflow.data.numpy_dataset import NumpyDataset
 
+from envs import env_class
 from lever_flow import tracking
 from lever_flow.agent.loop import demonstration_seeds
-from lever_flow.envs import env_class
 from lever_flow.episodes.demonstrations import Demonstrations, record
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.kinds import Upstream

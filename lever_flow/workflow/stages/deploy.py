@@ -9,29 +9,27 @@ from collections.abc import Iterator
 import mlflow
 import numpy as np
 import torch
-from mlflow.entities import RunStatus
 
-from lever_flow import owners, stopping, store, tracking
+from envs.emulator.process import EmulatorProcess
+from envs.hardware.errors import HardwareError
+from envs.hardware.robot import HardwareConfig
+from envs.hardware.sim import hardware_env
+from envs.task import NonFiniteAction
+from lever_flow import owners, store, tracking
 from lever_flow.agent.networks import StatePolicy
-from lever_flow.envs.emulator.process import EmulatorProcess
-from lever_flow.envs.hardware.errors import HardwareError
-from lever_flow.envs.hardware.robot import HardwareConfig
-from lever_flow.envs.hardware.sim import hardware_env
-from lever_flow.envs.task import NonFiniteAction
 from lever_flow.episodes import review
 from lever_flow.episodes.record import EpisodeRecord, run_episode
 from lever_flow.workflow import artefacts, registry
 from lever_flow.workflow.errors import WorkflowError, error_line
 from lever_flow.workflow.kinds import Upstream, needed_upstream
 from lever_flow.workflow.schema import DeployParams
-from lever_flow.workflow.stages.train import logged_policy
 
 
 def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str, float]:
     """Run the episodes inside the active MLflow run and log them under ``episodes/``."""
     source = needed_upstream("deploy", upstream)
     with tempfile.TemporaryDirectory() as workdir:
-        policy = logged_policy(source.run_id, workdir)
+        policy = registry.train_run_policy(source.run_id, workdir)
     return deploy_policy(params, policy, source.run_id)
 
 
@@ -90,16 +88,9 @@ def deploy_model(model_uri: str, params: DeployParams) -> tuple[str, dict[str, f
         tracking.TORCH_THREADS_TAG: str(torch.get_num_threads()),
     }
     run = mlflow.start_run(experiment_id=experiment, run_name="deploy", tags=tags)
-    try:
+    with tracking.ending_runs(error_line):
         mlflow.log_params(tracking.flatten(params.model_dump(mode="json"), "deploy"))
         metrics = deploy_policy(params, policy, train_run)
-    except KeyboardInterrupt:
-        tracking.end_active_runs(RunStatus.to_string(RunStatus.KILLED), stopping.name())
-        raise
-    except BaseException as error:
-        tracking.end_active_runs(RunStatus.to_string(RunStatus.FAILED), error_line(error))
-        raise
-    mlflow.end_run()
     return run.info.run_id, metrics
 
 

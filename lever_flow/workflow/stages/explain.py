@@ -12,14 +12,15 @@ from pathlib import Path
 import mlflow
 import numpy as np
 
+from envs.task import ACTION_NAMES, ACTION_SIZE, STATE_NAMES
 from lever_flow import tracking
 from lever_flow.agent import history
-from lever_flow.envs.task import ACTION_NAMES, ACTION_SIZE, STATE_NAMES
 from lever_flow.episodes.record import plain_json
 from lever_flow.episodes.review import load_episodes, recording_id
 from lever_flow.explain import attributions as explain
 from lever_flow.explain import plots as explain_plots
 from lever_flow.explain.recording import save_recording
+from lever_flow.workflow import registry
 from lever_flow.workflow.artefacts import (
     DEPLOY_EPISODES_DIR,
     EXPLAIN_CHECKS,
@@ -33,7 +34,6 @@ from lever_flow.workflow.artefacts import (
 from lever_flow.workflow.errors import WorkflowError
 from lever_flow.workflow.kinds import Upstream, needed_upstream
 from lever_flow.workflow.schema import ExplainParams
-from lever_flow.workflow.stages.train import logged_policy
 
 
 def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[str, float]:
@@ -45,7 +45,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
     if train_run is None:
         raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
     with tempfile.TemporaryDirectory() as workdir:
-        logged = logged_policy(train_run, workdir)
+        logged = registry.train_run_policy(train_run, workdir)
         policy = explain.explainable(logged)
         remembered = logged.history_size // ACTION_SIZE  # the last actions in its input (agent/history.py)
         inputs = [history.policy_inputs(r.states, r.actions, remembered)[:-1] for r in records]

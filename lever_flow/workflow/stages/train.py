@@ -14,20 +14,18 @@ import torch
 from mlflow.models import ModelSignature
 from mlflow.types import Schema, TensorSpec
 
+from envs import env_class
+from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES
 from lever_flow import tracking
 from lever_flow.agent.agent import Agent, TrainingDiverged
 from lever_flow.agent.checkpoint import (
     CheckpointError,
     fine_tune_agent,
     load_agent,
-    load_policy,
     save_checkpoint,
     save_policy,
 )
 from lever_flow.agent.loop import EpochMetrics, held_out_seeds, train
-from lever_flow.agent.networks import StatePolicy
-from lever_flow.envs import env_class
-from lever_flow.envs.task import ACTION_SIZE, PAPER_TEST_EPISODES
 from lever_flow.episodes.demonstrations import Demonstrations
 from lever_flow.episodes.record import run_episode, run_episodes, summary
 from lever_flow.episodes.review import episodes_dataset, log_episodes
@@ -208,29 +206,3 @@ def log_policy(agent: Agent) -> mlflow.models.model.ModelInfo:
             pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
             extra_files=[str(policy_file)],
         )
-
-
-def logged_policy(run_id: str, workdir: str) -> StatePolicy:
-    """The policy a train run logged as its MLflow model; of a run logged before its model carried the
-    policy file, the policy of its checkpoint. One line naming the run if neither is there or loads."""
-    try:
-        path = registry.policy_file(f"runs:/{run_id}/{artefacts.POLICY_MODEL}", workdir)
-    except mlflow.exceptions.MlflowException as error:
-        if "#####" in str(error):  # the model is there, but a file of it failed to download: say which
-            raise WorkflowError(
-                f"the policy of train run {run_id}: {registry.download_failure(error)}"
-            ) from None
-        path = None  # no model at all
-    if path is None:
-        try:
-            path = mlflow.artifacts.download_artifacts(
-                run_id=run_id, artifact_path=artefacts.CHECKPOINT, dst_path=workdir
-            )
-        except mlflow.exceptions.MlflowException:
-            raise WorkflowError(
-                f"train run {run_id} has neither a policy model ({artefacts.POLICY_MODEL}) nor a checkpoint"
-            ) from None
-    try:
-        return load_policy(path)
-    except CheckpointError as error:  # damaged, or planted in a shared store
-        raise WorkflowError(f"the policy of train run {run_id}: {error}") from None
