@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from envs.mujoco_sim import LeverMuJoCoEnv
-from envs.task import PAPER_TEST_EPISODES, REWARD_RANGE, TaskConfig
-from lever_flow.agent.agent import Agent
+from envs.task import PAPER_TEST_EPISODES, REWARD_RANGE, TaskConfig, compute_reward
+from lever_flow.agent.agent import Agent, on_tensors
 from lever_flow.agent.config import AgentConfig
 from lever_flow.episodes.record import run_episode
 from lever_flow.explain import attributions as explain
@@ -38,7 +38,7 @@ def episodes(horizon: int) -> tuple[torch.nn.Module, np.ndarray, np.ndarray]:
     """The explainable policy, the background states (four episodes) and the explained states (one)."""
     torch.manual_seed(0)
     config = AgentConfig()
-    agent = Agent(config, 19, 1, 4, horizon, REWARD_RANGE)
+    agent = Agent(config, 19, 1, 4, horizon, REWARD_RANGE, on_tensors(compute_reward))
     env = LeverMuJoCoEnv(TaskConfig(horizon=horizon))
     warmup = run_episode(env, agent.state_policy(), options=PAPER_TEST_EPISODES[0]).states
     agent.observation_normalizer.update(torch.as_tensor(warmup[:, :-1]))

@@ -41,6 +41,7 @@ from transfer import code_fingerprint, positive
 
 from envs.pybullet_sim import LeverPyBulletEnv
 from envs.task import PAPER_TEST_EPISODES, TaskConfig
+from lever_flow.agent.agent import make_agent
 from lever_flow.agent.checkpoint import save_checkpoint
 from lever_flow.agent.config import AgentConfig, DemonstrationConfig
 from lever_flow.agent.loop import demonstration_seeds, train
@@ -213,13 +214,9 @@ def train_run(name: str, seed: int, args, save: Path) -> dict:
     floor = Floor(config)
     spent = demonstrations.seconds if demonstrations is not None else 0.0
     curve = Curve(evaluation_env, seed, args.eval_episodes, args.held_out_every, floor, spent)
-    result = train(
-        clock,
-        config,
-        on_epoch=chained(curve, floor),
-        progress=True,
-        demonstrations=demonstrations.episodes if demonstrations is not None else None,
-    )
+    with contextlib.closing(LeverPyBulletEnv(task)) as env:  # tells the agent its sizes
+        agent = make_agent(env, config, demonstrations.episodes if demonstrations is not None else None)
+    result = train(clock, config, agent=agent, on_epoch=chained(curve, floor), progress=True)
     final = curve.add(result.agent)
     test = paper_test(evaluation_env, result.agent)
     wall = curve.points[-1]["wall_s"]

@@ -83,7 +83,7 @@ def main() -> None:
     rows = {"pybullet": (lambda: LeverPyBulletEnv(task()))}
     for gain in args.gains:
         rows[f"mujoco servos x{gain:g}"] = lambda gain=gain: LeverMuJoCoEnv(stiffer_servos(gain))
-    agent = load_agent(args.agent) if args.agent else None
+    agent = load_agent(args.agent, LeverMuJoCoEnv()) if args.agent else None
     seeds = held_out_seeds(agent.config.seed, args.episodes) if agent else []
 
     print(

@@ -125,12 +125,15 @@ def main() -> None:
         if args.finetune_epochs is not None:
             overrides.append(f"agent.epochs={args.finetune_epochs}")
         finetune = stage_params("finetune", overrides)
-        results = {"zero-shot": held_out(load_agent(checkpoint), finetune, args.eval_episodes)}
+        with contextlib.closing(env_factory(finetune)()) as env:
+            pretrained_agent = load_agent(checkpoint, env)
+        results = {"zero-shot": held_out(pretrained_agent, finetune, args.eval_episodes)}
         seconds = {}
         for randomised in (False, True):
             params = stage_params("finetune", [*overrides, f"task.randomization.enabled={randomised}"])
             start = time.perf_counter()
-            agent = fine_tune_agent(checkpoint, params.agent)
+            with contextlib.closing(env_factory(params)()) as env:
+                agent = fine_tune_agent(checkpoint, params.agent, env)
             agent = train(env_factory(params), params.agent, agent=agent, progress=False).agent
             name = f"fine-tuned {EVAL_ENVS[randomised]}"
             seconds[name] = round(time.perf_counter() - start, 1)

@@ -142,20 +142,14 @@ def train(
     ] = False,
 ) -> None:
     """Train DDPG + HER on the lever task, printing each epoch's test success rate."""
-    import dataclasses
     import functools
 
     from envs import env_class
     from envs.randomization import DynamicsRandomization
     from envs.task import TaskConfig
-    from lever_flow.agent.checkpoint import load_agent, save_checkpoint
-    from lever_flow.agent.config import AgentConfig
 
     _check_randomization(backend, randomize)
-    target = Path(checkpoint)
-    if target.is_dir() or not target.parent.is_dir():  # found now, not when the first epoch is saved
-        problem = "is a directory" if target.is_dir() else f"its directory {target.parent} does not exist"
-        raise typer.BadParameter(f"{checkpoint}: {problem}", param_hint="--checkpoint")
+    _check_checkpoint_target(checkpoint)
     chosen = {
         "seed": seed,
         "algorithm": algorithm.value if algorithm else None,
@@ -163,28 +157,16 @@ def train(
         "lr_critic": lr,
     }
     chosen = {name: value for name, value in chosen.items() if value is not None}
-    options = {"seed": "--seed", "algorithm": "--algorithm", "lr_actor": "--lr", "lr_critic": "--lr"}
-    if not resume:
-        try:
-            config = AgentConfig(**chosen, **({"epochs": epochs} if epochs else {}))
-        except ValueError as error:
-            raise typer.BadParameter(str(error), param_hint="--lr") from None
+    config = None if resume else _training_config(chosen, epochs)
+    task = TaskConfig(randomization=DynamicsRandomization(enabled=randomize))
+    make_env = functools.partial(env_class(backend.value), task)
     # the agent imports torch and TorchRL (seconds): only once the options are known to be good
-    from lever_flow.agent.checkpoint import CheckpointError, check_resumable
+    from lever_flow.agent.checkpoint import save_checkpoint
     from lever_flow.agent.loop import train as run_training
 
     agent = None
     if resume:
-        try:
-            agent = load_agent(checkpoint)
-        except CheckpointError as error:
-            raise typer.BadParameter(str(error), param_hint="--checkpoint") from None
-        config = dataclasses.replace(agent.config, **chosen, epochs=epochs or agent.config.epochs)
-        try:  # a resumed run goes on as it was trained: the rule train() holds it to, checked here first
-            check_resumable(agent.config, config)
-        except ValueError as error:
-            changed = next(options[name] for name in chosen if chosen[name] != getattr(agent.config, name))
-            raise typer.BadParameter(f"{checkpoint}: {error}", param_hint=changed) from None
+        agent, config = _resumed_agent(checkpoint, make_env, chosen, epochs)
         if agent.epoch >= config.epochs:
             typer.echo(
                 f"{checkpoint} is at epoch {agent.epoch} of {config.epochs} already: nothing to train "
@@ -192,10 +174,6 @@ def train(
             )
             return
         typer.echo(f"resuming {checkpoint} at epoch {agent.epoch} of {config.epochs}")
-    task = TaskConfig(
-        randomization=DynamicsRandomization(enabled=randomize),
-    )
-
     saved_epoch = agent.epoch if agent is not None else None  # what the checkpoint holds
 
     def report(metrics, agent):
@@ -209,23 +187,71 @@ def train(
         )
 
     try:
-        result = run_training(
-            functools.partial(env_class(backend.value), task), config, agent=agent, on_epoch=report
-        )
+        result = run_training(make_env, config, agent=agent, on_epoch=report)
     except KeyboardInterrupt:
-        if saved_epoch is None:
-            typer.echo(f"{stopping.name()} before the first epoch ended: no checkpoint written", err=True)
-        else:
-            same_simulator = (f" --backend {backend.value}" if backend is not Backend.pybullet else "") + (
-                " --randomize" if randomize else ""
-            )
-            typer.echo(
-                f"{stopping.name()}: {checkpoint} holds epoch {saved_epoch} of {config.epochs}; "
-                f"`lever-flow train --resume --checkpoint {checkpoint}{same_simulator}` finishes the run",
-                err=True,
-            )
-        raise typer.Exit(stopping.exit_code()) from None
+        _training_stopped(checkpoint, saved_epoch, config.epochs, backend, randomize)
     typer.echo(f"final test success {result.success_rate:.2f}; checkpoint {checkpoint}")
+
+
+TRAIN_OPTIONS = {"seed": "--seed", "algorithm": "--algorithm", "lr_actor": "--lr", "lr_critic": "--lr"}
+
+
+def _check_checkpoint_target(checkpoint: str) -> None:
+    """A --checkpoint that can be written, found now rather than when the first epoch is saved."""
+    target = Path(checkpoint)
+    if target.is_dir() or not target.parent.is_dir():
+        problem = "is a directory" if target.is_dir() else f"its directory {target.parent} does not exist"
+        raise typer.BadParameter(f"{checkpoint}: {problem}", param_hint="--checkpoint")
+
+
+def _training_config(chosen: dict, epochs: int | None):
+    """The agent's settings of a new training run: the paper's, with the options given."""
+    from lever_flow.agent.config import AgentConfig
+
+    try:
+        return AgentConfig(**chosen, **({"epochs": epochs} if epochs else {}))
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--lr") from None
+
+
+def _resumed_agent(checkpoint: str, make_env, chosen: dict, epochs: int | None):
+    """(the agent of --checkpoint, the settings it trains on with): it goes on as it was trained, the rule
+    train() holds it to, checked here first to name the option."""
+    import contextlib
+    import dataclasses
+
+    from lever_flow.agent.checkpoint import CheckpointError, check_resumable, load_agent
+
+    try:
+        with contextlib.closing(make_env()) as env:
+            agent = load_agent(checkpoint, env)
+    except CheckpointError as error:
+        raise typer.BadParameter(str(error), param_hint="--checkpoint") from None
+    config = dataclasses.replace(agent.config, **chosen, epochs=epochs or agent.config.epochs)
+    try:
+        check_resumable(agent.config, config)
+    except ValueError as error:
+        changed = next(TRAIN_OPTIONS[name] for name in chosen if chosen[name] != getattr(agent.config, name))
+        raise typer.BadParameter(f"{checkpoint}: {error}", param_hint=changed) from None
+    return agent, config
+
+
+def _training_stopped(
+    checkpoint: str, saved_epoch: int | None, epochs: int, backend, randomize: bool
+) -> None:
+    """Ctrl-C or a stop signal in ``train``: what the checkpoint holds and how to finish; exits."""
+    if saved_epoch is None:
+        typer.echo(f"{stopping.name()} before the first epoch ended: no checkpoint written", err=True)
+    else:
+        same_simulator = (f" --backend {backend.value}" if backend is not Backend.pybullet else "") + (
+            " --randomize" if randomize else ""
+        )
+        typer.echo(
+            f"{stopping.name()}: {checkpoint} holds epoch {saved_epoch} of {epochs}; "
+            f"`lever-flow train --resume --checkpoint {checkpoint}{same_simulator}` finishes the run",
+            err=True,
+        )
+    raise typer.Exit(stopping.exit_code()) from None
 
 
 # the --tracking-uri of the commands that start runs

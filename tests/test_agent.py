@@ -171,7 +171,7 @@ def test_the_ddpg_targets_follow_the_soft_update_and_a_checkpoint_load(tmp_path)
     ours, torchrls = targets(agent)
     assert not torch.allclose(ours, before) and torch.allclose(ours, torchrls, atol=1e-6)
     save_checkpoint(agent, tmp_path / "checkpoint.pt")
-    loaded = load_agent(tmp_path / "checkpoint.pt")
+    loaded = load_agent(tmp_path / "checkpoint.pt", PointGoalEnv())
     assert torch.allclose(targets(loaded)[0], ours, atol=1e-6)
 
 
@@ -254,16 +254,22 @@ def test_a_checkpoint_resumes_training_exactly(tmp_path):
     first = train(PointGoalEnv, dataclasses.replace(config, epochs=1), progress=False)
     save_checkpoint(first.agent, tmp_path / "checkpoint.pt", include_replay=True)
     # the straight run's config trains the checkpoint on to its end: the second epoch, exactly
-    resumed = train(PointGoalEnv, config, agent=load_agent(tmp_path / "checkpoint.pt"), progress=False)
+    resumed = train(
+        PointGoalEnv, config, agent=load_agent(tmp_path / "checkpoint.pt", PointGoalEnv()), progress=False
+    )
     assert [m.epoch for m in resumed.history] == [2]
     assert resumed.agent.epoch == 2 and resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)
     assert resumed.history[-1].success_rate == straight.history[-1].success_rate
     save_checkpoint(resumed.agent, tmp_path / "checkpoint.pt")
-    assert load_agent(tmp_path / "checkpoint.pt").config.epochs == 2  # what the run was trained to
+    assert (
+        load_agent(tmp_path / "checkpoint.pt", PointGoalEnv()).config.epochs == 2
+    )  # what the run was trained to
     # a run at its epochs already trains no further
-    done = train(PointGoalEnv, config, agent=load_agent(tmp_path / "checkpoint.pt"), progress=False)
+    done = train(
+        PointGoalEnv, config, agent=load_agent(tmp_path / "checkpoint.pt", PointGoalEnv()), progress=False
+    )
     assert done.history == [] and done.agent.updates == straight.agent.updates
 
 
@@ -281,7 +287,7 @@ def test_a_save_interrupted_while_writing_leaves_the_previous_checkpoint(tmp_pat
     with pytest.raises(KeyboardInterrupt):
         save_checkpoint(agent, tmp_path / "agent.pt")
     monkeypatch.undo()
-    assert load_agent(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
+    assert load_agent(tmp_path / "agent.pt", PointGoalEnv()).epoch == 0  # the previous checkpoint, whole
     assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]  # and nothing half-written beside it
 
 
@@ -305,7 +311,7 @@ def test_a_checkpoint_that_does_not_fit_on_the_disk_is_an_os_error_naming_it(tmp
     with files_limited_to(1000), pytest.raises(OSError, match="cannot write the checkpoint") as raised:
         save_checkpoint(agent, tmp_path / "agent.pt")
     assert raised.value.filename == str(tmp_path / "agent.pt")
-    assert load_agent(tmp_path / "agent.pt").epoch == 0  # the previous checkpoint, whole
+    assert load_agent(tmp_path / "agent.pt", PointGoalEnv()).epoch == 0  # the previous checkpoint, whole
     assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]
 
 
@@ -337,11 +343,13 @@ def test_a_fine_tune_draws_its_upstream_share_of_every_batch_from_the_upstream_r
     pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
     save_checkpoint(pretrain.agent, tmp_path / "pretrain.pt", include_replay=True)
     save_checkpoint(pretrain.agent, tmp_path / "no_replay.pt")
-    config = dataclasses.replace(TINY, epochs=1, upstream_replay_share=0.25)
-    agent = fine_tune_agent(tmp_path / "pretrain.pt", config)
-    assert agent.upstream_episodes.shape[0] == TINY.episodes_per_epoch
+    state = torch.load(tmp_path / "pretrain.pt", weights_only=True)
     # mark the upstream episodes: no action of the fine-tune's own can be 5
-    agent.upstream_episodes.set("action", torch.full_like(agent.upstream_episodes.get("action"), 5.0))
+    state["replay"]["action"] = torch.full_like(state["replay"]["action"], 5.0)
+    torch.save(state, tmp_path / "pretrain.pt")
+    config = dataclasses.replace(TINY, epochs=1, upstream_replay_share=0.25)
+    agent = fine_tune_agent(tmp_path / "pretrain.pt", config, PointGoalEnv())
+    assert len(agent.upstream_replay) == TINY.episodes_per_epoch  # episodes
     train(PointGoalEnv, config, agent=agent, progress=False)
     assert len(agent.replay) == config.episodes_per_epoch  # its own episodes apart from the upstream's
     batches = agent.sample(6, 128)
@@ -349,7 +357,7 @@ def test_a_fine_tune_draws_its_upstream_share_of_every_batch_from_the_upstream_r
     from_upstream = (batches.get("action")[..., 0] == 5.0).sum(-1)
     assert from_upstream.tolist() == [32] * 6
     with pytest.raises(ValueError, match="no_replay.pt: upstream_replay_share=0.25 needs a checkpoint"):
-        fine_tune_agent(tmp_path / "no_replay.pt", config)
+        fine_tune_agent(tmp_path / "no_replay.pt", config, PointGoalEnv())
     with pytest.raises(ValueError, match="upstream_replay_share=1.0 must be in"):
         AgentConfig(upstream_replay_share=1.0)
 
@@ -358,7 +366,7 @@ def test_a_ddpg_checkpoint_fine_tuned_as_td3_is_refused_in_one_line_naming_the_s
     pretrain = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
     save_checkpoint(pretrain.agent, tmp_path / "ddpg.pt")
     with pytest.raises(CheckpointError, match="ddpg.pt: algorithm=td3: the checkpoint was trained with ddpg"):
-        fine_tune_agent(tmp_path / "ddpg.pt", dataclasses.replace(TINY, algorithm="td3"))
+        fine_tune_agent(tmp_path / "ddpg.pt", dataclasses.replace(TINY, algorithm="td3"), PointGoalEnv())
 
 
 def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_path):
@@ -366,12 +374,22 @@ def test_a_fine_tune_checkpoint_resumes_exactly_with_its_upstream_replay(tmp_pat
     save_checkpoint(pretrain.agent, tmp_path / "pretrain.pt", include_replay=True)
     config = dataclasses.replace(TINY, epochs=2, lr_actor=8e-4, lr_critic=8e-4, upstream_replay_share=0.5)
     straight = train(
-        PointGoalEnv, config, agent=fine_tune_agent(tmp_path / "pretrain.pt", config), progress=False
+        PointGoalEnv,
+        config,
+        agent=fine_tune_agent(tmp_path / "pretrain.pt", config, PointGoalEnv()),
+        progress=False,
     )
     one = dataclasses.replace(config, epochs=1)
-    first = train(PointGoalEnv, one, agent=fine_tune_agent(tmp_path / "pretrain.pt", one), progress=False)
+    first = train(
+        PointGoalEnv,
+        one,
+        agent=fine_tune_agent(tmp_path / "pretrain.pt", one, PointGoalEnv()),
+        progress=False,
+    )
     save_checkpoint(first.agent, tmp_path / "finetune.pt", include_replay=True)
-    resumed = train(PointGoalEnv, config, agent=load_agent(tmp_path / "finetune.pt"), progress=False)
+    resumed = train(
+        PointGoalEnv, config, agent=load_agent(tmp_path / "finetune.pt", PointGoalEnv()), progress=False
+    )
     assert resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)
@@ -381,13 +399,13 @@ def test_a_checkpoint_at_its_last_epoch_saved_again_keeps_its_replay_for_a_fine_
     # a train stage stopped after its last epoch's checkpoint and resumed trains nothing more, then saves
     done = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False)
     save_checkpoint(done.agent, tmp_path / "stopped.pt", include_replay=True)
-    stopped = load_agent(tmp_path / "stopped.pt")
+    stopped = load_agent(tmp_path / "stopped.pt", PointGoalEnv())
     resumed = train(PointGoalEnv, done.agent.config, agent=stopped, progress=False)
     assert resumed.history == []
     save_checkpoint(resumed.agent, tmp_path / "resumed.pt", include_replay=True)
     config = dataclasses.replace(TINY, upstream_replay_share=0.5)
-    fine_tune = fine_tune_agent(tmp_path / "resumed.pt", config)
-    assert fine_tune.upstream_episodes.shape == done.agent.replay.episodes().shape
+    fine_tune = fine_tune_agent(tmp_path / "resumed.pt", config, PointGoalEnv())
+    assert fine_tune.upstream_replay.episodes().shape == done.agent.replay.episodes().shape
 
 
 class _Planted:
@@ -427,7 +445,7 @@ def test_a_checkpoint_whose_config_has_a_setting_the_agent_does_not_know_is_refu
     state["config"]["grasp_start_probability"] = 0.5  # a task setting: not the agent's
     torch.save(state, tmp_path / "odd.pt")
     with pytest.raises(CheckpointError, match="config has settings the agent does not know: grasp_start"):
-        load_agent(tmp_path / "odd.pt")
+        load_agent(tmp_path / "odd.pt", PointGoalEnv())
 
 
 @pytest.mark.parametrize("saved_as", ["checkpoint", "policy file"])

@@ -82,7 +82,7 @@ def test_train_resume_from_what_is_not_a_checkpoint_is_one_clear_line(tmp_path, 
 def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings(tmp_path):
     from envs.pybullet_sim import LeverPyBulletEnv
     from lever_flow.agent.agent import make_agent
-    from lever_flow.agent.checkpoint import load_agent, save_checkpoint
+    from lever_flow.agent.checkpoint import read_checkpoint, save_checkpoint
     from lever_flow.agent.config import AgentConfig
 
     path = tmp_path / "agent.pt"
@@ -92,11 +92,12 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
     result = run("train", "--resume", "--checkpoint", str(path))
     assert result.returncode == 0, result.stderr
     assert f"resuming {path} at epoch 0 of 1" in result.stdout and "epoch   1" in result.stdout
-    trained = load_agent(path)
-    assert trained.epoch == 1 and (trained.config.seed, trained.config.algorithm) == (3, "td3")
+    trained = read_checkpoint(path)
+    assert trained["counters"]["epoch"] == 1 and trained["config"]["seed"] == 3
+    assert trained["config"]["algorithm"] == "td3"
     result = run("train", "--resume", "--checkpoint", str(path))  # finished: nothing more
     assert result.returncode == 0 and f"{path} is at epoch 1 of 1 already: nothing to train" in result.stdout
-    assert load_agent(path).updates == trained.updates
+    assert read_checkpoint(path)["counters"] == trained["counters"]
     result = run("train", "--resume", "--checkpoint", str(path), "--seed", "1", "--epochs", "2")
     said = unboxed(result.stderr)
     assert result.returncode == 2, result.stderr
@@ -134,7 +135,7 @@ STOPS = [  # what stops a command: Ctrl-C, `timeout`/systemd/`docker stop`, a cl
 
 @pytest.mark.parametrize(("stop", "code", "said"), STOPS, ids=["ctrl-c", "sigterm", "sighup"])
 def test_a_stopped_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish(tmp_path, stop, code, said):
-    from lever_flow.agent.checkpoint import load_agent
+    from lever_flow.agent.checkpoint import read_checkpoint
 
     path = tmp_path / "agent.pt"
     train = subprocess.Popen(
@@ -151,7 +152,7 @@ def test_a_stopped_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish
     out, err = train.communicate(timeout=60)
     assert train.returncode == code and "Traceback" not in err, err
     assert f"{said}: {path} holds epoch 1 of 3; `lever-flow train --resume --checkpoint {path}`" in err
-    assert load_agent(path).epoch == 1
+    assert read_checkpoint(path)["counters"]["epoch"] == 1
 
 
 def test_a_learning_rate_that_is_not_positive_is_one_clear_line():

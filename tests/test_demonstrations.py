@@ -51,7 +51,7 @@ def coded_agent(upstream_share: float = 0.0, batch_share: float = 0.25) -> Agent
         upstream_replay_share=upstream_share,
         demonstrations=DemonstrationConfig(batch_share=batch_share),
     )
-    agent = Agent(config, 2, 1, 2, T, (-1.0, 0.0))
+    agent = Agent(config, 2, 1, 2, T, (-1.0, 0.0), exact_match)
 
     def replay(first_id: int, count: int, size: int) -> HindsightReplayBuffer:
         buffer = HindsightReplayBuffer(size * T, T, exact_match, config.relabel_ratio, agent.replay_generator)
@@ -70,7 +70,8 @@ def test_the_demonstration_buffer_is_never_overwritten():
     demonstrations = point_demonstrations(6)
     # an own replay of 3 episodes, which the 8 collected ones wrap around twice
     config = dataclasses.replace(TINY, epochs=2, buffer_size=3 * PointGoalEnv.horizon)
-    result = train(PointGoalEnv, config, demonstrations=demonstrations.clone(), progress=False)
+    agent = make_agent(PointGoalEnv(), config, demonstrations.clone())
+    result = train(PointGoalEnv, config, agent=agent, progress=False)
     agent = result.agent
     assert len(agent.demonstration_replay) == 6 and agent.demonstration_replay.buffer.storage.max_size == 6
     kept = agent.demonstration_replay.episodes()
@@ -152,6 +153,7 @@ def test_the_q_filter_clones_only_where_the_critic_prefers_the_demonstration(los
             KnownCritic(), in_keys=["observation", "desired_goal", "action"], out_keys=["state_action_value"]
         ),
         config,
+        (-1.0, 0.0),
     )
     (theta,) = loss.actor_network_params.values(True, True)  # the parameter the actor's optimiser steps
     with torch.no_grad():
@@ -227,14 +229,16 @@ def test_without_demonstrations_training_is_unchanged():
 def test_a_checkpoint_trained_with_demonstrations_resumes_exactly(tmp_path):
     demonstrations = point_demonstrations(4)
     config = dataclasses.replace(TINY, epochs=2)
-    straight = train(PointGoalEnv, config, demonstrations=demonstrations, progress=False)
-    first = train(
-        PointGoalEnv, dataclasses.replace(config, epochs=1), demonstrations=demonstrations, progress=False
+    straight = train(
+        PointGoalEnv, config, agent=make_agent(PointGoalEnv(), config, demonstrations), progress=False
     )
+    one = dataclasses.replace(config, epochs=1)
+    first = train(PointGoalEnv, one, agent=make_agent(PointGoalEnv(), one, demonstrations), progress=False)
     save_checkpoint(first.agent, tmp_path / "agent.pt", include_replay=True)
-    loaded = load_agent(tmp_path / "agent.pt")
-    assert loaded.config.demonstrations == config.demonstrations and loaded.demonstration_replay is None
-    resumed = train(PointGoalEnv, config, agent=loaded, demonstrations=demonstrations, progress=False)
+    assert "demonstrations" not in torch.load(tmp_path / "agent.pt", weights_only=True)  # handed over again
+    loaded = load_agent(tmp_path / "agent.pt", PointGoalEnv(), demonstrations=demonstrations)
+    assert loaded.config.demonstrations == config.demonstrations
+    resumed = train(PointGoalEnv, config, agent=loaded, progress=False)
     assert resumed.agent.updates == straight.agent.updates
     for x, y in zip(straight.agent.loss.parameters(), resumed.agent.loss.parameters()):
         assert torch.equal(x, y)

@@ -22,11 +22,11 @@ from envs.task import (
     STATE_NAMES,
     STATE_SIZE,
     TaskConfig,
+    compute_reward,
 )
 from lever_flow import tracking
 from lever_flow.agent import history
-from lever_flow.agent.agent import Agent
-from lever_flow.agent.checkpoint import save_checkpoint
+from lever_flow.agent.agent import Agent, on_tensors
 from lever_flow.agent.config import AgentConfig
 from lever_flow.episodes.files import recording_id
 from lever_flow.episodes.record import run_episode
@@ -39,10 +39,14 @@ from lever_flow.workflow.artefacts import DEPLOY_EPISODES_DIR
 from lever_flow.workflow.errors import WorkflowError
 from lever_flow.workflow.loader import dump_workflow
 from lever_flow.workflow.schema import ExplainParams
+from lever_flow.workflow.stages.train import log_policy
 
 HORIZON = 20  # short episodes keep DeepExplainer (one backward per step and action) quick
 EPISODES = 5  # the paper's: four for the background, one explained
 RERUN = Path(sys.executable).parent / "rerun"
+
+
+REWARD = on_tensors(compute_reward)  # the lever task's reward, which these agents never train on
 
 
 def _states(n: int, seed: int = 0) -> np.ndarray:
@@ -87,7 +91,7 @@ def test_a_linear_policy_gets_its_exact_shapley_values_from_both_estimators():
 def _agent(hidden_sizes: tuple[int, ...], states: np.ndarray, seed: int = 0) -> Agent:
     """An untrained agent whose normalisers have seen ``states`` (so normalisation does something)."""
     torch.manual_seed(seed)
-    agent = Agent(AgentConfig(hidden_sizes=hidden_sizes), STATE_SIZE - 1, 1, 4, HORIZON, REWARD_RANGE)
+    agent = Agent(AgentConfig(hidden_sizes=hidden_sizes), STATE_SIZE - 1, 1, 4, HORIZON, REWARD_RANGE, REWARD)
     agent.observation_normalizer.update(torch.as_tensor(states[:, :-1]))
     agent.goal_normalizer.update(torch.as_tensor(states[:, -1:]))
     return agent
@@ -113,7 +117,7 @@ def test_a_policy_with_memory_is_explained_by_physical_feature_and_its_grouped_v
     torch.manual_seed(0)
     config = AgentConfig(hidden_sizes=(64, 64), previous_actions=remembered)
     memory = remembered * len(ACTION_NAMES)
-    agent = Agent(config, STATE_SIZE - 1 + memory, 1, 4, HORIZON, REWARD_RANGE)
+    agent = Agent(config, STATE_SIZE - 1 + memory, 1, 4, HORIZON, REWARD_RANGE, REWARD)
     inputs = _states(200) @ np.eye(STATE_SIZE, STATE_SIZE + memory, dtype=np.float32)
     inputs[:, STATE_SIZE:] = np.random.default_rng(1).uniform(-1, 1, (200, memory))
     observed = [*range(STATE_SIZE - 1), *range(STATE_SIZE, STATE_SIZE + memory)]  # the actor's observation
@@ -172,7 +176,7 @@ WORKFLOW = {
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     """A workflow run whose deploy stage finished: five MuJoCo episodes of a policy whose actor is one
-    linear layer (then tanh), deployed from a train run's checkpoint."""
+    linear layer (then tanh), deployed from the policy model a train run logged."""
     root = tmp_path_factory.mktemp("explain")
     uri = f"sqlite:///{root / 'mlflow.db'}"
     with pytest.MonkeyPatch.context() as patch:
@@ -187,8 +191,7 @@ def store(tmp_path_factory):
         env.close()
         experiment = tracking.experiment_id(WORKFLOW["name"])
         with mlflow.start_run(experiment_id=experiment, run_name="train") as train:
-            save_checkpoint(agent, root / "agent.pt")
-            mlflow.log_artifact(str(root / "agent.pt"), "checkpoint")
+            log_policy(agent)
         workflow_tags = {tracking.tag("workflow"): WORKFLOW["name"]}
         with mlflow.start_run(experiment_id=experiment, tags=workflow_tags) as parent:
             mlflow.log_text(dump_workflow(WORKFLOW), artefacts.WORKFLOW)

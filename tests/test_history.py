@@ -90,7 +90,7 @@ def test_a_fine_tune_that_adds_memory_starts_from_the_very_policy_it_was_given(t
     pretrained = train(PointGoalEnv, dataclasses.replace(TINY, epochs=1), progress=False).agent
     save_checkpoint(pretrained, tmp_path / "pretrain.pt", include_replay=True)
     config = dataclasses.replace(TINY, epochs=1, previous_actions=2, upstream_replay_share=0.5)
-    agent = fine_tune_agent(tmp_path / "pretrain.pt", config)
+    agent = fine_tune_agent(tmp_path / "pretrain.pt", config, PointGoalEnv())
     states = torch.randn(16, 4)  # observation 2, goal 2
     remembered = torch.rand(16, 4) * 2 - 1
     with torch.no_grad():
@@ -108,12 +108,12 @@ def test_memory_is_kept_on_resume_and_never_taken_away_by_a_fine_tune(tmp_path):
         train(
             PointGoalEnv,
             dataclasses.replace(agent.config, previous_actions=1),
-            agent=load_agent(tmp_path / "agent.pt"),
+            agent=load_agent(tmp_path / "agent.pt", PointGoalEnv()),
         )
     with pytest.raises(
         ValueError, match="previous_actions=0: the checkpoint's policy reads its last 2 actions"
     ):
-        fine_tune_agent(tmp_path / "agent.pt", dataclasses.replace(TINY, previous_actions=0))
+        fine_tune_agent(tmp_path / "agent.pt", dataclasses.replace(TINY, previous_actions=0), PointGoalEnv())
 
 
 def test_memory_past_its_bound_is_refused():

@@ -982,9 +982,9 @@ def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as
 def test_deploy_and_explain_load_the_policy_model_a_train_run_logged_and_name_a_run_without_one(
     tmp_path, monkeypatch
 ):
-    from envs.task import REWARD_RANGE
+    from envs.task import REWARD_RANGE, compute_reward
     from lever_flow import tracking
-    from lever_flow.agent.agent import Agent
+    from lever_flow.agent.agent import Agent, on_tensors
     from lever_flow.agent.config import AgentConfig
     from lever_flow.workflow import artefacts, registry
     from lever_flow.workflow.errors import WorkflowError
@@ -992,7 +992,7 @@ def test_deploy_and_explain_load_the_policy_model_a_train_run_logged_and_name_a_
 
     monkeypatch.chdir(tmp_path)
     tracking.configure(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    agent = Agent(AgentConfig(hidden_sizes=(8,)), 19, 1, 4, 5, REWARD_RANGE)
+    agent = Agent(AgentConfig(hidden_sizes=(8,)), 19, 1, 4, 5, REWARD_RANGE, on_tensors(compute_reward))
     agent.observation_normalizer.update(torch.randn(40, 19) * 2 + 1)
     with mlflow.start_run() as current:  # what a train stage logs now: the model, and no checkpoint here
         log_policy(agent)

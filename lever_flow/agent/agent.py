@@ -5,29 +5,39 @@ from __future__ import annotations
 
 import copy
 import math
+import random
 from collections.abc import Callable
 
 import gymnasium as gym
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import SoftUpdate
 
+from lever_flow.agent import history
 from lever_flow.agent.config import AgentConfig
-from lever_flow.agent.her import HindsightReplayBuffer
+from lever_flow.agent.her import HindsightReplayBuffer, relabel
 from lever_flow.agent.loss import DEMONSTRATION, HERDDPGLoss, HERTD3Loss
 from lever_flow.agent.networks import Actor, Critic, GoalPolicy, StatePolicy
 from lever_flow.agent.normalizer import Normalizer
 
+RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
-def reward_fn_of(env: gym.Env) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-    """The env's own vectorised ``compute_reward``, on tensors, shaped [..., 1] for TorchRL."""
+
+def on_tensors(compute_reward: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> RewardFn:
+    """A vectorised reward of (achieved, desired goal) arrays, on tensors, shaped [..., 1] for TorchRL."""
 
     def reward(achieved: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
-        values = env.unwrapped.compute_reward(achieved.numpy(), desired.numpy(), None)
+        values = compute_reward(achieved.numpy(), desired.numpy())
         return torch.as_tensor(values, dtype=torch.float32).unsqueeze(-1)
 
     return reward
+
+
+def reward_fn_of(env: gym.Env) -> RewardFn:
+    """The goal env's own vectorised ``compute_reward``, on tensors."""
+    return on_tensors(lambda achieved, desired: env.unwrapped.compute_reward(achieved, desired, None))
 
 
 def adam(parameters, lr: float) -> torch.optim.Adam:
@@ -47,9 +57,20 @@ class Agent:
         action_size: int,
         horizon: int,
         reward_range: tuple[float, float],
+        reward_fn: RewardFn,
+        *,
+        upstream_episodes: TensorDictBase | None = None,
+        demonstrations: TensorDictBase | None = None,
     ):
+        """An agent with fresh networks, optimisers and counters and an empty replay of its own, for a goal
+        env whose ``compute_reward`` is ``reward_fn`` (on tensors) and gives rewards within
+        ``reward_range``. ``upstream_episodes`` (fine-tuning: the upstream stage's replay, drawn from at
+        ``config.upstream_replay_share``) and ``demonstrations`` (drawn from at
+        ``config.demonstrations.batch_share``) each go to a replay of their own, sized to them and never
+        written to again."""
         self.config, self.horizon, self.reward_range = config, horizon, reward_range
         self.observation_size, self.goal_size, self.action_size = observation_size, goal_size, action_size
+        self.reward_fn = reward_fn
         self.observation_normalizer = Normalizer(observation_size, config.norm_clip, config.norm_eps)
         self.goal_normalizer = Normalizer(goal_size, config.norm_clip, config.norm_eps)
         self.actor = Actor(observation_size, goal_size, action_size, config.hidden_sizes)
@@ -70,17 +91,49 @@ class Agent:
         self.actor_optimizer = adam(self.loss.actor_network_params.values(True, True), config.lr_actor)
         self.critic_optimizer = adam(critic_params.values(True, True), config.lr_critic)
         self.replay_generator = torch.Generator().manual_seed(config.seed)
-        self.replay: HindsightReplayBuffer | None = None  # made by train(), which knows the env's reward
-        self.saved_episodes: TensorDictBase | None = None  # a checkpoint's replay, until train() refills
-        # fine-tuning: the upstream stage's episodes, drawn from at config.upstream_replay_share; held as
-        # loaded until train() puts them in their own replay
-        self.upstream_replay: HindsightReplayBuffer | None = None
-        self.upstream_episodes: TensorDictBase | None = None
-        # learning from demonstrations: the demonstrate stage's episodes, drawn from at
-        # config.demonstrations.batch_share; train() puts them in a replay of their own size that nothing
-        # else writes to (not in checkpoints: the stage hands them to train() again on a resume)
-        self.demonstration_replay: HindsightReplayBuffer | None = None
+        self.replay = self.make_replay(config.buffer_size)
+        if demonstrations is not None:
+            config.check_demonstration_share(upstream=upstream_episodes is not None)
+        self.upstream_replay = self.replay_of(upstream_episodes)
+        # not in checkpoints: the demonstrate stage hands them over again on a resume
+        self.demonstration_replay = self.replay_of(demonstrations)
         self.epoch = self.env_steps = self.updates = self.episodes = 0
+
+    def make_replay(self, size: int) -> HindsightReplayBuffer:
+        """An empty replay of ``size`` transitions that relabels with the env's reward."""
+        config = self.config
+        return HindsightReplayBuffer(
+            size,
+            self.horizon,
+            self.reward_fn,
+            config.relabel_ratio,
+            self.replay_generator,
+            config.n_step,
+            config.gamma,
+        )
+
+    def replay_of(self, episodes: TensorDictBase | None) -> HindsightReplayBuffer | None:
+        """A replay holding exactly ``episodes`` (whole episodes [n, horizon]), or None without them."""
+        if episodes is None:
+            return None
+        replay = self.make_replay(episodes.numel())
+        replay.extend(episodes)
+        return replay
+
+    def update_normalizers(self, episodes: TensorDictBase) -> None:
+        """Normaliser statistics from whole episodes [n, horizon], every transition relabelled as training
+        will see it (drawing on the replay generator)."""
+        n, horizon = episodes.shape
+        relabelled = relabel(
+            episodes,
+            torch.arange(n).repeat_interleave(horizon),
+            torch.arange(horizon).repeat(n),
+            self.reward_fn,
+            self.config.relabel_ratio,
+            self.replay_generator,
+        )
+        self.observation_normalizer.update(relabelled.get("observation"))
+        self.goal_normalizer.update(relabelled.get("desired_goal"))
 
     @property
     def policy(self) -> GoalPolicy:
@@ -176,16 +229,32 @@ def check_finite(losses: dict, agent: Agent) -> None:
         )
 
 
-def make_agent(env: gym.Env, config: AgentConfig) -> Agent:
-    spaces = env.observation_space
-    return Agent(
+def seed_everything(seed: int) -> None:
+    """Seed torch's, numpy's and Python's random streams: a training run's fresh start."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def make_agent(env: gym.Env, config: AgentConfig, demonstrations: TensorDictBase | None = None) -> Agent:
+    """A fresh agent for ``env``, the task's goal env (the memory ``config.previous_actions`` adds to its
+    observation is counted here): every random stream seeded with ``config.seed`` before its networks are
+    drawn; with ``demonstrations`` (whole episodes [n, horizon]), its normalisers have seen them as the
+    batches will."""
+    seed_everything(config.seed)
+    agent = Agent(
         config,
-        spaces["observation"].shape[0],
-        spaces["desired_goal"].shape[0],
+        history.observation_size(env, config.previous_actions),
+        env.observation_space["desired_goal"].shape[0],
         env.action_space.shape[0],
         env.unwrapped.horizon,
         reward_range_of(env),
+        reward_fn_of(env),
+        demonstrations=demonstrations,
     )
+    if demonstrations is not None:
+        agent.update_normalizers(demonstrations)
+    return agent
 
 
 def reward_range_of(env: gym.Env) -> tuple[float, float]:
@@ -197,15 +266,3 @@ def reward_range_of(env: gym.Env) -> tuple[float, float]:
             f"{type(env.unwrapped).__name__}: reward_range={declared!r}: declare (lowest, highest)"
         )
     return float(declared[0]), float(declared[1])
-
-
-def make_replay(agent: Agent, env: gym.Env, size: int | None = None) -> HindsightReplayBuffer:
-    return HindsightReplayBuffer(
-        size or agent.config.buffer_size,
-        agent.horizon,
-        reward_fn_of(env),
-        agent.config.relabel_ratio,
-        agent.replay_generator,
-        agent.config.n_step,
-        agent.config.gamma,
-    )

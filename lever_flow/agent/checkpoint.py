@@ -12,12 +12,13 @@ import random
 from dataclasses import asdict, fields
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 from lever_flow.agent import history
-from lever_flow.agent.agent import Agent
+from lever_flow.agent.agent import Agent, reward_fn_of, seed_everything
 from lever_flow.agent.config import AgentConfig
 from lever_flow.agent.networks import StatePolicy, make_state_policy
 
@@ -109,20 +110,16 @@ def checkpoint_state(agent: Agent, include_replay: bool = False) -> dict:
             "python": random.getstate(),  # a tuple of ints: plain
         },
     }
-    # a loaded agent that trained no further holds its replays as loaded, not yet in replay buffers
-    own = agent.replay.episodes() if agent.replay is not None else agent.saved_episodes
-    upstream = (
-        agent.upstream_replay.episodes() if agent.upstream_replay is not None else agent.upstream_episodes
-    )
-    if include_replay and own is not None:
-        state["replay"] = own.to_dict()
-    if include_replay and upstream is not None:
-        state["upstream_replay"] = upstream.to_dict()
+    if include_replay:
+        state["replay"] = agent.replay.episodes().to_dict()
+    if include_replay and agent.upstream_replay is not None:
+        state["upstream_replay"] = agent.upstream_replay.episodes().to_dict()
     return state
 
 
 def restore(agent: Agent, state: dict) -> None:
-    """``agent`` as ``checkpoint_state`` saw it, its random generators (and the process's) included."""
+    """``agent`` as ``checkpoint_state`` saw it, its random generators (and the process's) and its own
+    replay included (its upstream replay is built with it: ``load_agent``)."""
     agent.load_networks(state)
     agent.actor_optimizer.load_state_dict(state["actor_optimizer"])
     agent.critic_optimizer.load_state_dict(state["critic_optimizer"])
@@ -132,8 +129,8 @@ def restore(agent: Agent, state: dict) -> None:
     agent.replay_generator.set_state(state["rng"]["replay"])
     np.random.set_state(numpy_rng_from_plain(state["rng"]["numpy"]))
     random.setstate(state["rng"]["python"])
-    agent.saved_episodes = episodes_from_plain(state.get("replay"))
-    agent.upstream_episodes = episodes_from_plain(state.get("upstream_replay"))
+    if "replay" in state:
+        agent.replay.extend(episodes_from_plain(state["replay"]))
 
 
 def save_checkpoint(agent: Agent, path: str | Path, include_replay: bool = False) -> None:
@@ -152,11 +149,23 @@ def save_checkpoint(agent: Agent, path: str | Path, include_replay: bool = False
         partial.unlink(missing_ok=True)
 
 
-def load_agent(path: str | Path, config: AgentConfig | None = None) -> Agent:
-    """The agent a checkpoint saved, to train on: it resumes the random generators of the process too."""
+def load_agent(
+    path: str | Path,
+    env: gym.Env,
+    config: AgentConfig | None = None,
+    demonstrations: TensorDictBase | None = None,
+) -> Agent:
+    """The agent a checkpoint saved, to train on in ``env`` (whose reward its replays relabel with): it
+    resumes the random generators of the process too. ``demonstrations`` are the ones it trained with
+    (checkpoints do not hold them)."""
     state = read_checkpoint(path)
     agent = Agent(
-        config or _saved_config(state, path), *_saved_sizes(state, path), _saved_reward_range(state, path)
+        config or _saved_config(state, path),
+        *_saved_sizes(state, path),
+        _saved_reward_range(state, path),
+        reward_fn_of(env),
+        upstream_episodes=episodes_from_plain(state.get("upstream_replay")),
+        demonstrations=demonstrations,
     )
     restore(agent, state)
     return agent
@@ -222,6 +231,10 @@ def save_policy(agent: Agent, path: str | Path) -> None:
     )
 
 
+def _no_reward(achieved: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+    raise RuntimeError("an agent read for its policy alone knows no env's reward to train with")
+
+
 def load_policy(path: str | Path) -> StatePolicy:
     """The policy artefact (state -> action) of a policy file or of a whole checkpoint, for inference,
     leaving the process's random generators as they were (building the networks draws initial weights;
@@ -232,7 +245,7 @@ def load_policy(path: str | Path) -> StatePolicy:
     config, sizes = _saved_config(state, path), _saved_sizes(state, path)
     with torch.random.fork_rng(devices=[]):
         if whole:
-            agent = Agent(config, *sizes, _saved_reward_range(state, path))
+            agent = Agent(config, *sizes, _saved_reward_range(state, path), _no_reward)
         else:
             observation_size, goal_size, action_size, _ = sizes
             policy = make_state_policy(
@@ -259,10 +272,13 @@ def load_policy(path: str | Path) -> StatePolicy:
     return policy
 
 
-def fine_tune_agent(path: str | Path, config: AgentConfig) -> Agent:
-    """A new agent that starts from a checkpoint's networks, targets and normalisers, with fresh
-    optimisers at ``config``'s learning rates, an empty replay buffer and its own counters; with
-    ``config.upstream_replay_share`` it also draws on the checkpoint's replay. With more
+def fine_tune_agent(
+    path: str | Path, config: AgentConfig, env: gym.Env, demonstrations: TensorDictBase | None = None
+) -> Agent:
+    """A new agent for ``env`` that starts from a checkpoint's networks, targets and normalisers, with
+    fresh optimisers at ``config``'s learning rates, an empty replay buffer, its own counters and every
+    random stream seeded with ``config.seed``; with ``config.upstream_replay_share`` it also draws on the
+    checkpoint's replay, and with ``demonstrations`` on those (its normalisers have seen them). With more
     ``previous_actions`` than the checkpoint's, the new inputs start with zero weights: the fine-tune
     starts from the very policy it was given."""
     state = read_checkpoint(path)
@@ -281,19 +297,31 @@ def fine_tune_agent(path: str | Path, config: AgentConfig) -> Agent:
         )
     observation_size, goal_size, action_size, horizon = _saved_sizes(state, path)
     added = (config.previous_actions - saved) * action_size
-    reward_range = _saved_reward_range(state, path)
-    agent = Agent(config, observation_size + added, goal_size, action_size, horizon, reward_range)
-    agent.load_networks(history.with_inputs(state, observation_size, added) if added else state)
+    upstream = None
     if config.upstream_replay_share > 0:
         if "replay" not in state:
             raise ValueError(
                 f"{path}: upstream_replay_share={config.upstream_replay_share} needs a checkpoint "
                 "saved with its replay buffer, and this one has none"
             )
-        episodes = episodes_from_plain(state["replay"])
+        upstream = episodes_from_plain(state["replay"])
         if added:  # as the fine-tune's own observations read: with the actions taken before
-            episodes = history.episodes_with_actions(episodes, config.previous_actions, saved)
-        agent.upstream_episodes = episodes
+            upstream = history.episodes_with_actions(upstream, config.previous_actions, saved)
+    agent = Agent(
+        config,
+        observation_size + added,
+        goal_size,
+        action_size,
+        horizon,
+        _saved_reward_range(state, path),
+        reward_fn_of(env),
+        upstream_episodes=upstream,
+        demonstrations=demonstrations,
+    )
+    agent.load_networks(history.with_inputs(state, observation_size, added) if added else state)
+    seed_everything(config.seed)
+    if demonstrations is not None:
+        agent.update_normalizers(demonstrations)
     return agent
 
 

@@ -18,6 +18,11 @@ import torch
 from gymnasium import spaces
 
 
+def observation_size(env: gym.Env, count: int) -> int:
+    """Entries of ``env``'s observation with its last ``count`` actions appended."""
+    return env.observation_space["observation"].shape[0] + count * env.action_space.shape[0]
+
+
 class PreviousActions(gym.Wrapper):
     """A goal env whose ``observation`` ends with the last ``count`` actions it was given, newest first
     (zeros before the first)."""
@@ -25,8 +30,7 @@ class PreviousActions(gym.Wrapper):
     def __init__(self, env: gym.Env, count: int):
         super().__init__(env)
         self.count = count
-        inner = env.observation_space["observation"]
-        size = inner.shape[0] + count * env.action_space.shape[0]
+        size = observation_size(env, count)
         self.observation_space = spaces.Dict(
             {**env.observation_space.spaces, "observation": spaces.Box(-np.inf, np.inf, (size,), np.float32)}
         )

@@ -5,7 +5,6 @@ deterministic test episodes. Library pieces are TorchRL's: ``Collector``, storag
 from __future__ import annotations
 
 import logging
-import random
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -19,12 +18,11 @@ from torchrl.collectors import BaseCollector
 from tqdm import tqdm
 
 from lever_flow.agent import history
-from lever_flow.agent.agent import Agent, check_finite, make_agent, make_replay, reward_fn_of
+from lever_flow.agent.agent import Agent, check_finite, make_agent
 from lever_flow.agent.checkpoint import check_resumable
 from lever_flow.agent.collectors import build_collector
 from lever_flow.agent.config import AgentConfig, CollectorConfig
 from lever_flow.agent.exploration import ExploringPolicy
-from lever_flow.agent.her import relabel
 from lever_flow.agent.networks import GoalPolicy
 from lever_flow.threads import FairThreads
 
@@ -138,20 +136,72 @@ def mean_of(losses: list[dict[str, float]], name: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def update_normalizers(agent: Agent, episodes: TensorDictBase, reward_fn) -> None:
-    """Normaliser statistics from whole episodes [n, horizon], every transition relabelled as training will
-    see it (drawing on the agent's replay generator)."""
-    n, horizon = episodes.shape
-    relabelled = relabel(
-        episodes,
-        torch.arange(n).repeat_interleave(horizon),
-        torch.arange(horizon).repeat(n),
-        reward_fn,
-        agent.config.relabel_ratio,
-        agent.replay_generator,
+def test_seeds(config: AgentConfig, epoch: int) -> list[int]:
+    """Seeds of the deterministic test episodes at the end of ``epoch``: seeds no training episode uses."""
+    first = TEST_SEED_OFFSET + config.seed * 10_000 + epoch * config.test_episodes
+    return list(range(first, first + config.test_episodes))
+
+
+def epoch_metrics(
+    agent: Agent, success: float, losses: list[dict[str, float]], times: dict[str, float], threads: list[int]
+) -> EpochMetrics:
+    """What the epoch just ended measured: ``times`` holds its seconds of collection, of updates and in
+    all (``collect``, ``update``, ``epoch``), ``threads`` the updates' torch threads each cycle."""
+    config = agent.config
+    return EpochMetrics(
+        epoch=agent.epoch,
+        success_rate=success,
+        critic_loss=mean_of(losses, "critic_loss"),
+        actor_loss=mean_of(losses, "actor_loss"),
+        q_mean=mean_of(losses, "q_mean"),
+        env_steps=agent.env_steps,
+        updates=agent.updates,
+        env_steps_per_s=config.cycles_per_epoch
+        * config.episodes_per_cycle
+        * agent.horizon
+        / max(times["collect"], 1e-9),
+        updates_per_s=config.cycles_per_epoch * config.updates_per_cycle / max(times["update"], 1e-9),
+        seconds=times["epoch"],
+        bc_loss=mean_of(losses, "bc_loss"),
+        bc_filter_rate=mean_of(losses, "bc_filter_rate"),
+        torch_threads=float(np.mean(threads or [torch.get_num_threads()])),
     )
-    agent.observation_normalizer.update(relabelled.get("observation"))
-    agent.goal_normalizer.update(relabelled.get("desired_goal"))
+
+
+class ProgressBar:
+    """The cycles' progress bar, showing the epoch, the last test success and the env steps a second."""
+
+    def __init__(self, agent: Agent, show: bool):
+        cycles = (agent.config.epochs - agent.epoch) * agent.config.cycles_per_epoch
+        self.bar = tqdm(total=cycles, disable=not show, unit="cycle", leave=False)
+        self.success, self.collected_before, self.first_step = 0.0, 0.0, agent.env_steps
+
+    def cycle_done(self, agent: Agent, collected_this_epoch: float) -> None:
+        steps_per_s = (agent.env_steps - self.first_step) / max(
+            self.collected_before + collected_this_epoch, 1e-9
+        )
+        self.bar.update()
+        self.bar.set_postfix(
+            epoch=agent.epoch + 1, success=f"{self.success:.2f}", steps_per_s=f"{steps_per_s:.0f}"
+        )
+
+    def epoch_done(self, success: float, collected: float) -> None:
+        self.success, self.collected_before = success, self.collected_before + collected
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def start_collecting(make_env: EnvFactory, agent: Agent, collection: CollectorConfig):
+    """The collector of ``train`` and its iterator of batches, built without moving torch's random stream
+    (building it draws numbers); a prefetching one, whose worker runs ahead, is seeded here once."""
+    rng = torch.get_rng_state()
+    collector = make_collector(make_env, agent, collection)
+    if collection.prefetches:
+        collector.set_seed(agent.config.seed + agent.episodes)
+    batches = iter(collector)
+    torch.set_rng_state(rng)
+    return collector, batches
 
 
 # --- the loop ----------------------------------------------------------------------------------------
@@ -165,66 +215,30 @@ def train(
     collection: CollectorConfig | None = None,
     on_epoch: Callable[[EpochMetrics, Agent], None] | None = None,
     progress: bool = True,
-    demonstrations: TensorDictBase | None = None,
 ) -> TrainResult:
-    """Train until the agent has ``config.epochs`` epochs: from scratch, from a fresh ``agent`` (fine-tuning,
-    see ``checkpoint.fine_tune_agent``), or on from a loaded checkpoint (which resumes exactly: its counters
-    seed the episodes and its RNG states continue, so the same ``config`` gives the run an interruption broke
-    off; a larger ``epochs`` trains it on). ``collection`` says where episodes are collected (default: in
-    this process). ``demonstrations``, whole episodes [n, horizon] as the collector's (pass the same ones
-    again to resume), go to a replay of their own from which every batch draws
-    ``config.demonstrations.batch_share``, and the actor clones them where the critic prefers them."""
+    """Train ``agent`` until it has ``config.epochs`` epochs: a fresh one (``make_agent``, the default), one
+    fine-tuned from a checkpoint (``checkpoint.fine_tune_agent``) or one loaded to resume
+    (``checkpoint.load_agent``: its counters seed the episodes and its random generators continue, so the
+    same ``config`` gives the run an interruption broke off; a larger ``epochs`` trains it on).
+    ``collection`` says where episodes are collected (default: in this process)."""
     config = config or (agent.config if agent is not None else AgentConfig())
-    if agent is not None:
-        check_resumable(agent.config, config)
-        agent.config = config  # its checkpoints record the run's epochs
-        if agent.epoch >= config.epochs:  # trained to its end already
-            return TrainResult(agent)
+    if agent is None:
+        agent = fresh_agent(make_env, config)
+    check_resumable(agent.config, config)
+    agent.config = config  # its checkpoints record the run's epochs
+    result = TrainResult(agent)
+    if agent.epoch >= config.epochs:  # trained to its end already
+        return result
     torch.set_num_threads(config.torch_threads)
     fair = FairThreads(config.torch_threads) if config.adapt_threads else None
     make_env = history.env_factory(make_env, config.previous_actions)  # what the policy remembers, observed
     test_envs = [make_env() for _ in range(config.test_episodes)]
-    test_env = test_envs[0]  # also tells the agent the env's sizes and reward
-    fresh = agent is None or agent.updates == 0
-    if fresh:  # a fresh start (or fine-tune) seeds every random stream
-        torch.manual_seed(config.seed)
-        np.random.seed(config.seed)
-        random.seed(config.seed)
-    if agent is None:
-        agent = make_agent(test_env, config)
-    if agent.replay is None:
-        agent.replay = make_replay(agent, test_env)
-        if agent.saved_episodes is not None:
-            agent.replay.extend(agent.saved_episodes)
-            agent.saved_episodes = None
-    if agent.upstream_episodes is not None and agent.upstream_replay is None:
-        agent.upstream_replay = make_replay(agent, test_env, agent.upstream_episodes.numel())
-        agent.upstream_replay.extend(agent.upstream_episodes)
-        agent.upstream_episodes = None  # the replay holds them now
-    if demonstrations is not None and agent.demonstration_replay is None:
-        config.check_demonstration_share(upstream=agent.upstream_replay is not None)
-        # sized to them exactly and never extended: collected episodes go to agent.replay only
-        agent.demonstration_replay = make_replay(agent, test_env, demonstrations.numel())
-        agent.demonstration_replay.extend(demonstrations)
-        if fresh:  # the normalisers see the demonstrations as the batches will (a checkpoint has them)
-            update_normalizers(agent, demonstrations, reward_fn_of(test_env))
     collection = collection or CollectorConfig()
-    rng = torch.get_rng_state()  # building the collector draws random numbers: keep the stream exact
-    collector = make_collector(make_env, agent, collection)
-    if collection.prefetches:  # its worker runs ahead: seeded once, not per cycle
-        collector.set_seed(config.seed + agent.episodes)
-    batches = iter(collector)
-    torch.set_rng_state(rng)
-    reward_fn = reward_fn_of(test_env)
-    result = TrainResult(agent)
-    epochs = config.epochs - agent.epoch
-    bar = tqdm(total=epochs * config.cycles_per_epoch, disable=not progress, unit="cycle", leave=False)
-    last_success, collect_total, first_step = 0.0, 0.0, agent.env_steps  # for the progress bar
-
+    collector, batches = start_collecting(make_env, agent, collection)
+    bar = ProgressBar(agent, progress)
     try:
-        for _ in range(epochs):
-            epoch_start, collect_time, update_time = time.perf_counter(), 0.0, 0.0
-            losses, threads_used = [], []
+        for _ in range(config.epochs - agent.epoch):
+            epoch_start, times, losses, threads = time.perf_counter(), {"collect": 0.0, "update": 0.0}, [], []
             for _ in range(config.cycles_per_epoch):
                 # 1. collect whole episodes with exploration; each cycle is seeded by the episode count (a
                 # prefetching collector, whose worker runs a cycle ahead, was seeded once)
@@ -236,56 +250,32 @@ def train(
                 agent.episodes += episodes.shape[0]
                 agent.env_steps += episodes.numel()
                 # 2. normaliser statistics from the new episodes, relabelled as training will see them
-                update_normalizers(agent, episodes, reward_fn)
-                collect_time += time.perf_counter() - t
+                agent.update_normalizers(episodes)
+                times["collect"] += time.perf_counter() - t
                 # 3. gradient updates on relabelled batches, then the targets follow; neither replay nor
                 # normaliser changes during the updates, so the cycle's batches are drawn and normalised
                 # at once
                 if fair is not None:
-                    threads_used.append(fair.adjust())
+                    threads.append(fair.adjust())
                 t = time.perf_counter()
-                drawn = agent.sample(config.updates_per_cycle, config.batch_size)
-                for batch in drawn.unbind(0):
+                for batch in agent.sample(config.updates_per_cycle, config.batch_size).unbind(0):
                     losses.append(agent.update(batch))
                 check_finite(losses[-1], agent)  # before a diverged policy collects or is saved
                 agent.target_updater.step()
-                update_time += time.perf_counter() - t
-                bar.update()
+                times["update"] += time.perf_counter() - t
                 # a prefetching worker collects all epoch long
-                collected = time.perf_counter() - epoch_start if collection.prefetches else collect_time
-                steps_per_s = (agent.env_steps - first_step) / max(collect_total + collected, 1e-9)
-                bar.set_postfix(
-                    epoch=agent.epoch + 1, success=f"{last_success:.2f}", steps_per_s=f"{steps_per_s:.0f}"
+                bar.cycle_done(
+                    agent, time.perf_counter() - epoch_start if collection.prefetches else times["collect"]
                 )
             if collection.prefetches:
-                collect_time = time.perf_counter() - epoch_start
+                times["collect"] = time.perf_counter() - epoch_start
             # 4. deterministic test episodes on held-out seeds
             agent.epoch += 1
-            seeds = [
-                TEST_SEED_OFFSET + config.seed * 10_000 + agent.epoch * config.test_episodes + i
-                for i in range(config.test_episodes)
-            ]
-            success = evaluate(agent.policy, test_envs, seeds)
-            metrics = EpochMetrics(
-                epoch=agent.epoch,
-                success_rate=success,
-                critic_loss=float(np.mean([x["critic_loss"] for x in losses])),
-                actor_loss=float(np.mean([x["actor_loss"] for x in losses if "actor_loss" in x])),
-                q_mean=float(np.mean([x["q_mean"] for x in losses])),
-                env_steps=agent.env_steps,
-                updates=agent.updates,
-                env_steps_per_s=config.cycles_per_epoch
-                * config.episodes_per_cycle
-                * agent.horizon
-                / max(collect_time, 1e-9),
-                updates_per_s=config.cycles_per_epoch * config.updates_per_cycle / max(update_time, 1e-9),
-                seconds=time.perf_counter() - epoch_start,
-                bc_loss=mean_of(losses, "bc_loss"),
-                bc_filter_rate=mean_of(losses, "bc_filter_rate"),
-                torch_threads=float(np.mean(threads_used or [torch.get_num_threads()])),
-            )
+            success = evaluate(agent.policy, test_envs, test_seeds(config, agent.epoch))
+            times["epoch"] = time.perf_counter() - epoch_start
+            metrics = epoch_metrics(agent, success, losses, times, threads)
             result.history.append(metrics)
-            last_success, collect_total = success, collect_total + collect_time
+            bar.epoch_done(success, times["collect"])
             if on_epoch is not None:
                 on_epoch(metrics, agent)
     finally:  # however it ends (a Ctrl-C, a full disk): the bar clears its line, the workers stop
@@ -294,3 +284,12 @@ def train(
         for env in test_envs:
             env.close()
     return result
+
+
+def fresh_agent(make_env: EnvFactory, config: AgentConfig) -> Agent:
+    """``make_agent`` for the env ``make_env`` makes (closed once it has told the agent its sizes)."""
+    env = make_env()
+    try:
+        return make_agent(env, config)
+    finally:
+        env.close()

@@ -13,11 +13,12 @@ import numpy as np
 import torch
 from mlflow.models import ModelSignature
 from mlflow.types import Schema, TensorSpec
+from tensordict import TensorDictBase
 
 from envs import env_class
 from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES
 from lever_flow import tracking
-from lever_flow.agent.agent import Agent, TrainingDiverged
+from lever_flow.agent.agent import Agent, TrainingDiverged, make_agent
 from lever_flow.agent.checkpoint import (
     CheckpointError,
     fine_tune_agent,
@@ -38,21 +39,76 @@ from lever_flow.workflow.schema import TrainParams
 def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, float]:
     """Train inside the active MLflow run; log metrics per epoch, the checkpoint and the policy model,
     then the held-out evaluation and the paper's five test episodes (plots, table, Rerun recordings)."""
-    config = params.agent
-    task = params.task
-    make_env = functools.partial(env_class(params.backend), task)
-    seeds = held_out_seeds(config.seed, params.eval_episodes)
+    make_env = functools.partial(env_class(params.backend), params.task)
+    seeds = held_out_seeds(params.agent.seed, params.eval_episodes)
     with tempfile.TemporaryDirectory() as workdir:
+        demonstrations = upstream_demonstrations(upstream, workdir)
+        agent = starting_agent(params, upstream, make_env, demonstrations, workdir, seeds)
+        path = Path(workdir) / "agent.pt"
+        try:
+            result = train(
+                make_env,
+                params.agent,
+                agent=agent,
+                collection=params.collector,
+                on_epoch=lambda metrics, agent: log_epoch(metrics, agent, path),
+            )
+        except TrainingDiverged as error:
+            raise WorkflowError(str(error)) from None
+        agent = result.agent
+        if not result.history:  # log_epoch logged it already unless no epoch was left to train
+            log_checkpoint(agent, path)
+        model = log_policy(agent)
+    held_out = log_evaluation(agent.state_policy(), make_env, seeds, agent.epoch)
+    run = mlflow.get_run(mlflow.active_run().info.run_id)
+    version_tags = {
+        "workflow": mlflow.get_experiment(run.info.experiment_id).name,  # a workflow's experiment is its own
+        "stage": run.data.tags.get(tracking.tag("stage"), run.info.run_name),
+        "simulator": params.backend,
+        "held_out_success": f"{held_out:.3f}",
+    }
+    registry.register_policy(model.model_uri, params.registered_model, version_tags)
+    return {tracking.METRIC_EVAL_SUCCESS: held_out}
+
+
+def upstream_demonstrations(upstream: list[Upstream], workdir: str) -> TensorDictBase | None:
+    """The episodes of the upstream demonstrate stage, logged as the run's training input (None without
+    one)."""
+    shown = upstream_of_kind(upstream, "demonstrate")
+    if shown is None:
+        return None
+    from lever_flow.workflow.stages.demonstrate import demonstrations_dataset
+
+    recorded = Demonstrations.load(
+        mlflow.artifacts.download_artifacts(
+            run_id=shown.run_id, artifact_path=artefacts.DEMONSTRATIONS, dst_path=workdir
+        )
+    )
+    mlflow.log_input(demonstrations_dataset(recorded, shown.run_id), context="training")
+    return recorded.episodes
+
+
+def starting_agent(
+    params: TrainParams,
+    upstream: list[Upstream],
+    make_env,
+    demonstrations: TensorDictBase | None,
+    workdir: str,
+    seeds: list[int],
+) -> Agent:
+    """The agent the stage trains: on from the last checkpoint of an interrupted attempt of this stage, or
+    else fine-tuned from the upstream train stage's checkpoint (its zero-shot success logged), or fresh."""
+    config = params.agent
+    with contextlib.closing(make_env()) as env:
         agent = None
         start_from = upstream_of_kind(upstream, "train")
         if start_from is not None:  # fine-tune: start from the upstream stage's policy and critic
             checkpoint = mlflow.artifacts.download_artifacts(
                 run_id=start_from.run_id, artifact_path=artefacts.CHECKPOINT, dst_path=workdir
             )
-            agent = checkpoint_of(start_from.run_id, fine_tune_agent, checkpoint, config)
+            agent = checkpoint_of(start_from.run_id, fine_tune_agent, checkpoint, config, env, demonstrations)
             mlflow.set_tag(tracking.tag("init_from"), start_from.run_id)
-            with contextlib.closing(make_env()) as env:
-                zero_shot = summary(run_episodes(env, agent.state_policy(), seeds))
+            zero_shot = summary(run_episodes(env, agent.state_policy(), seeds))
             mlflow.log_metric(tracking.METRIC_ZERO_SHOT_SUCCESS, zero_shot["success_rate"], step=0)
         attempt = interrupted_attempt()
         if attempt is not None:  # this stage was stopped part-way before: on from its last epoch
@@ -60,84 +116,57 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
             local = mlflow.artifacts.download_artifacts(
                 run_id=attempt, artifact_path=artefacts.CHECKPOINT, dst_path=str(Path(workdir, "attempt"))
             )
-            agent = checkpoint_of(attempt, load_agent, local)
+            agent = checkpoint_of(attempt, load_agent, local, env, None, demonstrations)
             mlflow.set_tag(tracking.tag("resumed_from"), attempt)
             print(f"resuming from epoch {agent.epoch} of run {attempt}", flush=True)
-        demonstrations = None
-        shown = upstream_of_kind(upstream, "demonstrate")
-        if shown is not None:  # learn from the oracle's episodes too (the engine tags their run)
-            from lever_flow.workflow.stages.demonstrate import demonstrations_dataset
+        return agent if agent is not None else make_agent(env, config, demonstrations)
 
-            recorded = Demonstrations.load(
-                mlflow.artifacts.download_artifacts(
-                    run_id=shown.run_id, artifact_path=artefacts.DEMONSTRATIONS, dst_path=workdir
-                )
-            )
-            mlflow.log_input(demonstrations_dataset(recorded, shown.run_id), context="training")
-            demonstrations = recorded.episodes
-        path = Path(workdir) / "agent.pt"
 
-        def log_epoch(metrics: EpochMetrics, agent: Agent) -> None:
-            cloning = {
-                tracking.METRIC_TRAIN_BC_LOSS: metrics.bc_loss,
-                tracking.METRIC_TRAIN_BC_FILTER_RATE: metrics.bc_filter_rate,
-            }
-            mlflow.log_metrics(
-                {
-                    tracking.METRIC_TRAIN_SUCCESS: metrics.success_rate,
-                    "train/critic_loss": metrics.critic_loss,
-                    "train/actor_loss": metrics.actor_loss,
-                    "train/q_mean": metrics.q_mean,
-                    "perf/env_steps_per_s": metrics.env_steps_per_s,
-                    "perf/updates_per_s": metrics.updates_per_s,
-                    "perf/torch_threads": metrics.torch_threads,
-                    **{name: value for name, value in cloning.items() if value is not None},
-                },
-                step=metrics.epoch,
-            )
-            # every epoch, with its replay, in the run: a stage stopped in any way (kill -9 too) goes on
-            # from here when its workflow run is resumed
-            save_checkpoint(agent, path, include_replay=True)
-            mlflow.log_artifact(str(path), artifact_path=Path(artefacts.CHECKPOINT).parent.as_posix())
+def log_epoch(metrics: EpochMetrics, agent: Agent, path: Path) -> None:
+    """One epoch's metrics and the checkpoint it ends with."""
+    cloning = {
+        tracking.METRIC_TRAIN_BC_LOSS: metrics.bc_loss,
+        tracking.METRIC_TRAIN_BC_FILTER_RATE: metrics.bc_filter_rate,
+    }
+    mlflow.log_metrics(
+        {
+            tracking.METRIC_TRAIN_SUCCESS: metrics.success_rate,
+            "train/critic_loss": metrics.critic_loss,
+            "train/actor_loss": metrics.actor_loss,
+            "train/q_mean": metrics.q_mean,
+            "perf/env_steps_per_s": metrics.env_steps_per_s,
+            "perf/updates_per_s": metrics.updates_per_s,
+            "perf/torch_threads": metrics.torch_threads,
+            **{name: value for name, value in cloning.items() if value is not None},
+        },
+        step=metrics.epoch,
+    )
+    # every epoch, in the run: a stage stopped in any way (kill -9 too) goes on from here when its
+    # workflow run is resumed
+    log_checkpoint(agent, path)
 
-        try:
-            result = train(
-                make_env,
-                config,
-                agent=agent,
-                collection=params.collector,
-                on_epoch=log_epoch,
-                demonstrations=demonstrations,
-            )
-        except TrainingDiverged as error:
-            raise WorkflowError(str(error)) from None
-        agent = result.agent
-        # with the replay: the checkpoint resumes exactly, and a fine-tune downstream draws on its episodes
-        # (upstream_replay_share); log_epoch logged it already unless no epoch was left to train
-        if not result.history:
-            save_checkpoint(agent, path, include_replay=True)
-            mlflow.log_artifact(str(path), artifact_path=Path(artefacts.CHECKPOINT).parent.as_posix())
-        model = log_policy(agent)
-    policy = agent.state_policy()
+
+def log_checkpoint(agent: Agent, path: Path) -> None:
+    """The agent's checkpoint, with its replay: it resumes exactly, and a fine-tune downstream draws on its
+    episodes (``upstream_replay_share``)."""
+    save_checkpoint(agent, path, include_replay=True)
+    mlflow.log_artifact(str(path), artifact_path=Path(artefacts.CHECKPOINT).parent.as_posix())
+
+
+def log_evaluation(policy, make_env, seeds: list[int], step: int) -> float:
+    """The policy's held-out episodes and the paper's five test episodes, logged (metrics, datasets, the
+    test episodes reviewed); its held-out success."""
     with contextlib.closing(make_env()) as env:
         held_out_records = run_episodes(env, policy, seeds)
         held_out = summary(held_out_records)
         # the paper's test episodes fix the initial conditions; the seed fixes any randomised dynamics
         test = [run_episode(env, policy, seed=i, options=o) for i, o in enumerate(PAPER_TEST_EPISODES)]
-    mlflow.log_metrics({tracking.EVAL_PREFIX + k: v for k, v in held_out.items()}, step=agent.epoch)
+    mlflow.log_metrics({tracking.EVAL_PREFIX + k: v for k, v in held_out.items()}, step=step)
     mlflow.log_input(episodes_dataset(held_out_records, HELD_OUT_DATASET), context="evaluation")
     mlflow.log_input(episodes_dataset(test, TEST_DATASET), context="evaluation")
     test_summary = log_episodes(test, artefacts.TEST_EPISODES_DIR)
-    mlflow.log_metrics({tracking.TEST_PREFIX + k: v for k, v in test_summary.items()}, step=agent.epoch)
-    run = mlflow.get_run(mlflow.active_run().info.run_id)
-    version_tags = {
-        "workflow": mlflow.get_experiment(run.info.experiment_id).name,  # a workflow's experiment is its own
-        "stage": run.data.tags.get(tracking.tag("stage"), run.info.run_name),
-        "simulator": params.backend,
-        "held_out_success": f"{held_out['success_rate']:.3f}",
-    }
-    registry.register_policy(model.model_uri, params.registered_model, version_tags)
-    return {tracking.METRIC_EVAL_SUCCESS: held_out["success_rate"]}
+    mlflow.log_metrics({tracking.TEST_PREFIX + k: v for k, v in test_summary.items()}, step=step)
+    return held_out["success_rate"]
 
 
 HELD_OUT_DATASET = "held-out episodes"  # MLflow dataset names: what scored a train run
