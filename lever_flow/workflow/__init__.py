@@ -1,1 +1,1 @@
-"""Declarative workflows: YAML stages (train, deploy, explain) run and tracked in MLflow."""
+"""Declarative workflows: YAML stages (train, demonstrate, deploy, explain) run and tracked in MLflow."""

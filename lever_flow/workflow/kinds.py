@@ -1,7 +1,8 @@
 """The stage kinds a workflow can use: what parameters each takes, what runs it, what it hands downstream,
 which of its parameters a sweep sets, and what the loader checks against the stages it needs.
 
-Adding a kind is one entry here (its runner is imported only when a stage of that kind runs).
+A kind's runner is imported when a stage of that kind runs, not before: the loader and the CLI's listings
+stay light. Adding a kind takes an entry here and the files ``docs/extending.md`` lists.
 """
 
 from __future__ import annotations
