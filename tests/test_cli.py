@@ -63,7 +63,10 @@ def test_randomisation_outside_mujoco_is_refused_in_one_line():
     [
         (None, "no checkpoint at {path}"),
         (b"not a checkpoint\n", "{path}: not a lever-flow checkpoint (UnpicklingError)"),
-        ({"weights": [1.0]}, "{path}: not a lever-flow checkpoint (it has no config, sizes, reward_range, loss,"),
+        (
+            {"weights": [1.0]},
+            "{path}: not a lever-flow checkpoint (it has no config, sizes, reward_range, loss,",
+        ),
     ],
     ids=["missing", "another-file", "another-torch-file"],
 )
