@@ -1,4 +1,6 @@
-"""The console script, run as a user runs it."""
+"""The command line as a user meets it: each command in this process (helpers.lever_flow), and in a
+process of its own where that is what a check is about (the installed script, signals, a real port, what
+reaches the terminal)."""
 
 import os
 import signal
@@ -9,13 +11,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import PRETRAIN, tiny
+from helpers import PRETRAIN, lever_flow, lever_flow_process, tiny
 
 BIN = Path(sys.executable).parent
-
-
-def run(*args):
-    return subprocess.run([str(BIN / "lever-flow"), *args], capture_output=True, text=True, timeout=300)
 
 
 def unboxed(stderr: str) -> str:
@@ -24,13 +22,15 @@ def unboxed(stderr: str) -> str:
 
 
 def test_help_lists_the_commands():
-    result = run("--help")
+    result = lever_flow_process(None, "--help")  # the installed console script itself
     assert result.returncode == 0
     assert "oracle" in result.stdout
 
 
 def test_oracle_prints_each_episodes_error():
-    result = run("oracle", "--episodes", "3", "--seed", "7")
+    # pybullet prints its build time from C, on import and on connect: only a process of its own shows
+    # what reaches the terminal
+    result = lever_flow_process(None, "oracle", "--episodes", "3", "--seed", "7")
     assert result.returncode == 0, result.stderr
     rows = [line for line in result.stdout.splitlines() if line.strip()[:1].isdigit()]
     assert len(rows) == 3
@@ -40,20 +40,20 @@ def test_oracle_prints_each_episodes_error():
 
 
 def test_bad_option_is_one_clear_line():
-    result = run("oracle", "--start", "midair")
+    result = lever_flow(None, "oracle", "--start", "midair")
     assert result.returncode != 0
     assert "Traceback" not in result.stderr
     assert "midair" in result.stderr
 
 
 def test_oracle_runs_in_mujoco():
-    result = run("oracle", "--backend", "mujoco", "--episodes", "2")
+    result = lever_flow(None, "oracle", "--backend", "mujoco", "--episodes", "2")
     assert result.returncode == 0, result.stderr
     assert "success rate" in result.stdout
 
 
 def test_randomisation_outside_mujoco_is_refused_in_one_line():
-    result = run("oracle", "--randomize")
+    result = lever_flow(None, "oracle", "--randomize")
     assert result.returncode == 2
     assert "needs --backend mujoco" in result.stderr and "Traceback" not in result.stderr
 
@@ -73,7 +73,7 @@ def test_train_resume_from_what_is_not_a_checkpoint_is_one_clear_line(tmp_path, 
         path.write_bytes(content)
     elif content is not None:
         torch.save(content, path)
-    result = run("train", "--resume", "--checkpoint", str(path), "--epochs", "1")
+    result = lever_flow(None, "train", "--resume", "--checkpoint", str(path), "--epochs", "1")
     assert result.returncode == 2, result.stderr
     said = unboxed(result.stderr)
     assert message.format(path=path) in said and "Traceback" not in result.stderr, result.stderr
@@ -89,15 +89,15 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
     env = LeverPyBulletEnv()
     save_checkpoint(make_agent(env, AgentConfig(seed=3, epochs=1, algorithm="td3")), path)  # untrained
     env.close()
-    result = run("train", "--resume", "--checkpoint", str(path))
+    result = lever_flow(None, "train", "--resume", "--checkpoint", str(path))
     assert result.returncode == 0, result.stderr
     assert f"resuming {path} at epoch 0 of 1" in result.stdout and "epoch   1" in result.stdout
     trained = load_agent(path)
     assert trained.epoch == 1 and (trained.config.seed, trained.config.algorithm) == (3, "td3")
-    result = run("train", "--resume", "--checkpoint", str(path))  # finished: nothing more
+    result = lever_flow(None, "train", "--resume", "--checkpoint", str(path))  # finished: nothing more
     assert result.returncode == 0 and f"{path} is at epoch 1 of 1 already: nothing to train" in result.stdout
     assert load_agent(path).updates == trained.updates
-    result = run("train", "--resume", "--checkpoint", str(path), "--seed", "1", "--epochs", "2")
+    result = lever_flow(None, "train", "--resume", "--checkpoint", str(path), "--seed", "1", "--epochs", "2")
     said = unboxed(result.stderr)
     assert result.returncode == 2, result.stderr
     assert f"{path}: seed=1: the agent was trained with seed=3; training on may change only epochs" in said
@@ -107,7 +107,7 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
 @pytest.mark.parametrize("where", ["missing-directory", "a-directory"])
 def test_a_checkpoint_path_that_cannot_be_written_is_refused_before_training(tmp_path, where):
     checkpoint = tmp_path / "runs" / "agent.pt" if where == "missing-directory" else tmp_path
-    result = run("train", "--checkpoint", str(checkpoint), "--epochs", "1")
+    result = lever_flow(None, "train", "--checkpoint", str(checkpoint), "--epochs", "1")
     said = unboxed(result.stderr)
     problem = (
         f"its directory {tmp_path / 'runs'} does not exist"
@@ -155,13 +155,13 @@ def test_a_stopped_train_says_which_epoch_the_checkpoint_holds_and_how_to_finish
 
 
 def test_a_learning_rate_that_is_not_positive_is_one_clear_line():
-    result = run("train", "--lr", "-3", "--epochs", "1")
+    result = lever_flow(None, "train", "--lr", "-3", "--epochs", "1")
     assert result.returncode == 2
     assert "lr_actor=-3.0 must be positive" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_train_help_lists_its_options():
-    result = run("train", "--help")
+    result = lever_flow(None, "train", "--help")
     assert result.returncode == 0
     for option in ("--epochs", "--algorithm", "--resume", "--backend", "--lr"):
         assert option in result.stdout
@@ -169,19 +169,6 @@ def test_train_help_lists_its_options():
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ROOT / "workflows" / "smoke.yaml"
-
-
-def run_in(cwd: Path, *args, env: dict[str, str] | None = None):
-    """The CLI in ``cwd``, without this process's MLflow variables: on the default store there."""
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
-    return subprocess.run(
-        [str(BIN / "lever-flow"), *map(str, args)],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**clean, **(env or {})},
-    )
 
 
 def one_error_line(result) -> str:
@@ -210,13 +197,13 @@ FILE_STORE = "error: tracking URI {uri!r} is a path: MLflow's file store is depr
     ids=lambda value: str(value).split("/")[-1] if isinstance(value, Path) else None,
 )
 def test_a_tracking_uri_that_is_no_store_or_server_is_one_line(tmp_path, args, uri, message):
-    said = one_error_line(run_in(tmp_path, *args, "--tracking-uri", uri))
+    said = one_error_line(lever_flow(tmp_path, *args, "--tracking-uri", uri))
     assert said.startswith(message.format(uri=uri)), said
     assert not list(tmp_path.iterdir())
 
 
 def test_a_tracking_uri_from_the_environment_is_checked_and_named(tmp_path):
-    said = one_error_line(run_in(tmp_path, "runs", env={"MLFLOW_TRACKING_URI": "bogus://x"}))
+    said = one_error_line(lever_flow(tmp_path, "runs", env={"MLFLOW_TRACKING_URI": "bogus://x"}))
     assert said.startswith("error: $MLFLOW_TRACKING_URI 'bogus://x' is not an MLflow store or server"), said
 
 
@@ -234,7 +221,7 @@ def test_a_tracking_uri_from_the_environment_is_checked_and_named(tmp_path):
 def test_a_command_that_reads_a_missing_store_says_so_and_creates_none(tmp_path, args):
     args = [str(arg).format(tmp=tmp_path) for arg in args]
     uri = args[-1] if args[-1].startswith("sqlite") else f"sqlite:///mlflow.db in {tmp_path}"
-    said = one_error_line(run_in(tmp_path, *args))
+    said = one_error_line(lever_flow(tmp_path, *args))
     assert said == f"error: there is no MLflow store at {uri}; `lever-flow run` creates one", said
     assert not list(tmp_path.iterdir())
 
@@ -254,7 +241,7 @@ def test_a_command_that_reads_a_missing_store_says_so_and_creates_none(tmp_path,
 )
 def test_an_option_out_of_range_is_refused_before_anything_starts(tmp_path, args, message):
     (tmp_path / "mlflow.db").touch()  # ui: a store to serve, were the option good
-    result = run_in(tmp_path, *args)
+    result = lever_flow(tmp_path, *args)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert message in unboxed(result.stderr) and result.stdout == "", result.stdout + result.stderr
 
@@ -267,24 +254,27 @@ def test_ui_on_a_port_in_use_says_so_in_one_line(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        said = one_error_line(run_in(tmp_path, "ui", "--port", port))
+        # a real port: were it not refused, `mlflow ui` would start, in a process that times out
+        said = one_error_line(lever_flow_process(tmp_path, "ui", "--port", port, timeout=300))
     assert said.startswith(f"error: --port {port}: cannot serve on 127.0.0.1:{port} (Address already in use)")
 
 
 def test_a_resumed_run_refuses_parameters_other_than_those_it_ran_with(smoke):
     cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
-    said = one_error_line(run_in(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=5"))
+    said = one_error_line(lever_flow(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=5"))
     assert said == (
         f"error: pretrain.agent.seed=5, but workflow run {run_id} ran with pretrain.agent.seed=3: a resumed "
         "run keeps its parameters (drop the override or edit, or start a new run without --resume)"
     )
-    same = run_in(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=3")
+    same = lever_flow(cwd, "run", SMOKE, "--resume", run_id, "-S", "pretrain.agent.seed=3")
     assert same.returncode == 0 and same.stdout.splitlines()[-1] == f"workflow run {run_id}", same.stderr
 
 
 def test_a_stage_rerun_refuses_overrides_of_the_stages_it_keeps(smoke):
     cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
-    said = one_error_line(run_in(cwd, "stage", "explain", "--run-id", run_id, "-S", "pretrain.agent.seed=5"))
+    said = one_error_line(
+        lever_flow(cwd, "stage", "explain", "--run-id", run_id, "-S", "pretrain.agent.seed=5")
+    )
     assert said == (
         f"error: pretrain.agent.seed=5: stage 'pretrain' does not run again (only 'explain' does) and keeps "
         f"workflow run {run_id}'s pretrain.agent.seed=3; override only explain.*"
@@ -293,7 +283,9 @@ def test_a_stage_rerun_refuses_overrides_of_the_stages_it_keeps(smoke):
 
 def test_view_refuses_an_episode_of_an_explain_stage(smoke):
     cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
-    said = one_error_line(run_in(cwd, "view", run_id, "--stage", "explain", "--episode", "5", "--no-viewer"))
+    said = one_error_line(
+        lever_flow(cwd, "view", run_id, "--stage", "explain", "--episode", "5", "--no-viewer")
+    )
     assert said.startswith("error: --episode 5: an explain stage shows the episode it explained (episodes/")
 
 
@@ -313,9 +305,10 @@ TWO_TRAINS = (
 
 
 @pytest.mark.parametrize(("stop", "code", "said"), STOPS, ids=["ctrl-c", "sigterm", "sighup"])
-def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path, stop, code, said):
+def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path, new_store, stop, code, said):
     from mlflow.tracking import MlflowClient
 
+    new_store(tmp_path)
     scratch = tmp_path / "tmp"  # the run's temporary folders (checkpoints, downloads) go here
     scratch.mkdir()
     clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")} | {"TMPDIR": str(scratch)}
@@ -351,7 +344,7 @@ def test_a_stopped_run_marks_the_stage_killed_and_says_how_to_continue(tmp_path,
     )
     if stop != signal.SIGINT:  # what stopped the run does not change how it resumes: checked once
         return
-    resumed = run_in(tmp_path, *resume.split()[1:])  # what it says it does
+    resumed = lever_flow(tmp_path, *resume.split()[1:])  # what it says it does
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert resumed.stdout.startswith("pretrain: finished earlier in this workflow run")
     assert c.get_run(run_id).info.status == "FINISHED"
@@ -381,9 +374,10 @@ def start_two_trains(tmp_path: Path, text: str = TWO_TRAINS) -> tuple[subprocess
     return workflow, workflow_file, parent.info.run_id, finetune
 
 
-def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
+def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path, new_store):
     from mlflow.tracking import MlflowClient
 
+    new_store(tmp_path)
     workflow, workflow_file, run_id, finetune = start_two_trains(tmp_path)
     c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     deadline = time.monotonic() + 120
@@ -394,7 +388,7 @@ def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
     workflow.wait()
     epochs_done = len(c.get_metric_history(finetune, "train/success_rate"))
     assert c.get_run(run_id).info.status == "RUNNING"
-    listing = run_in(tmp_path, "runs")
+    listing = lever_flow(tmp_path, "runs")
     assert listing.returncode == 0, listing.stderr
     assert f"{run_id}  tiny  KILLED" in listing.stdout
     assert (
@@ -406,7 +400,7 @@ def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
         for r in c.search_runs(["1"], "tags.`lever_flow.stage` != ''")
     }
     assert stages == {"pretrain": "FINISHED", "finetune": "KILLED"}
-    resumed = run_in(tmp_path, "run", workflow_file, "--resume", run_id)
+    resumed = lever_flow(tmp_path, "run", workflow_file, "--resume", run_id)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert resumed.stdout.startswith("pretrain: finished earlier in this workflow run")
     assert c.get_run(run_id).info.status == "FINISHED"
@@ -418,13 +412,14 @@ def test_a_killed_run_is_marked_killed_by_the_next_look_and_resumes(tmp_path):
     assert steps[0] >= epochs_done and steps[-1] == 20, (steps, epochs_done)
 
 
-def test_resume_refuses_a_workflow_run_that_is_still_running(tmp_path):
+def test_resume_refuses_a_workflow_run_that_is_still_running(tmp_path, new_store):
+    new_store(tmp_path)
     # a finetune that outlasts the second command's start on a busy machine (it is killed at the end)
     workflow, workflow_file, run_id, _ = start_two_trains(
         tmp_path, TWO_TRAINS.replace("epochs: 20", "epochs: 5000")
     )
     try:
-        second = run_in(tmp_path, "run", workflow_file, "--resume", run_id)
+        second = lever_flow(tmp_path, "run", workflow_file, "--resume", run_id)
     finally:
         workflow.kill()
         workflow.wait()
@@ -433,17 +428,18 @@ def test_resume_refuses_a_workflow_run_that_is_still_running(tmp_path):
     assert f"workflow run {run_id} is still running (pid {workflow.pid} on host " in lines[0]
 
 
-def test_a_failed_run_names_the_workflow_run_and_how_to_resume_it(tmp_path):
+def test_a_failed_run_names_the_workflow_run_and_how_to_resume_it(tmp_path, new_store):
+    new_store(tmp_path)
     no_arm = ("-S", "deploy.emulate=false")  # and its serial port is not there
     workflow_file = tiny(tmp_path)
-    result = run_in(tmp_path, "run", workflow_file, *no_arm)
+    result = lever_flow(tmp_path, "run", workflow_file, *no_arm)
     said = result.stderr.strip().splitlines()[-1]  # after MLflow's and training's progress
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
     run_id = said.split("(workflow run ")[-1].split(";")[0]
     resume = f"lever-flow run {workflow_file} {' '.join(no_arm)} --resume {run_id}"
     assert said.startswith("error: deploy: servo bus (U2D2): no serial port /dev/ttyNOTHERE"), said
     assert said.endswith(f" (workflow run {run_id}; `{resume}` keeps its finished stages and runs the rest)")
-    resumed = run_in(tmp_path, *resume.split()[1:])  # what it says it does: deploy fails again, alone
+    resumed = lever_flow(tmp_path, *resume.split()[1:])  # what it says it does: deploy fails again, alone
     assert resumed.returncode == 2 and resumed.stderr.strip().splitlines()[-1] == said, resumed.stderr
     kept = [line.split(":")[0] for line in resumed.stdout.splitlines() if "finished earlier" in line]
     assert kept == ["pretrain"], resumed.stdout
@@ -458,24 +454,20 @@ def test_a_failed_run_names_the_workflow_run_and_how_to_resume_it(tmp_path):
     ],
 )
 def test_help_shows_the_defaults_that_options_without_one_name(command, defaults):
-    result = subprocess.run(
-        [str(BIN / "lever-flow"), command, "--help"],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "COLUMNS": "200"},  # one line per option
-    )
+    result = lever_flow(None, command, "--help", env={"COLUMNS": "200"})  # one line per option
     assert result.returncode == 0, result.stderr
     assert all(default in result.stdout for default in defaults), result.stdout
     assert " .  " not in result.stdout  # what rich leaves of a help text's own "[default: ...]"
 
 
 def test_oracle_over_one_episode_says_episode():
-    result = run("oracle", "--episodes", "1")
+    result = lever_flow(None, "oracle", "--episodes", "1")
     assert result.returncode == 0, result.stderr
     assert " over 1 episode (threshold" in result.stdout.splitlines()[-1], result.stdout
 
 
 def test_oracle_gui_without_a_display_says_it_needs_one(tmp_path):
+    # in a process of its own: were the check gone, pybullet's GUI would end the process it runs in
     no_display = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     result = subprocess.run(
         [str(BIN / "lever-flow"), "oracle", "--gui"], capture_output=True, text=True, env=no_display
@@ -489,7 +481,7 @@ def test_view_keeps_recordings_in_a_cache_not_a_new_temporary_directory_each_tim
     cwd, run_id, _ = smoke  # conftest.py: a smoke run, pretrain seed 3
     cache = tmp_path / "cache"
     for _ in range(2):  # the second view reuses the first's place
-        result = run_in(cwd, "view", run_id, "--no-viewer", env={"XDG_CACHE_HOME": str(cache)})
+        result = lever_flow(cwd, "view", run_id, "--no-viewer", env={"XDG_CACHE_HOME": str(cache)})
         assert result.returncode == 0, result.stderr
         (path,) = (Path(line) for line in result.stdout.splitlines())
         assert path.is_file() and path.is_relative_to(cache / "lever-flow" / "recordings"), path
@@ -525,10 +517,11 @@ def test_runs_started_at_once_in_a_new_folder_all_finish(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def tiny_store(tmp_path_factory) -> Path:
+def tiny_store(tmp_path_factory, new_store) -> Path:
     """A folder whose store holds one run of the tiny workflow: pretrain, then deploy on the emulator."""
     cwd = tmp_path_factory.mktemp("tiny")
-    first = run_in(cwd, "run", tiny(cwd))
+    new_store(cwd)
+    first = lever_flow(cwd, "run", tiny(cwd))
     assert first.returncode == 0, first.stderr[-2000:]
     return cwd
 
@@ -545,7 +538,9 @@ def test_a_damaged_upstream_policy_is_one_line_naming_the_run(tiny_store):
     policy = stored.read_bytes()
     stored.write_bytes(b"not a checkpoint")  # a damaged disk, or a file planted in a shared store
     try:
-        again = run_in(tiny_store, "stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"])
+        again = lever_flow(
+            tiny_store, "stage", "deploy", "--run-id", pretrain.data.tags["mlflow.parentRunId"]
+        )
     finally:
         stored.write_bytes(policy)  # the store's other tests deploy it
     said = [line for line in again.stderr.splitlines() if line.startswith(("error", "Traceback"))]
@@ -576,16 +571,16 @@ def test_deploy_runs_a_registered_policy_on_the_emulator_outside_any_workflow(ti
     c = MlflowClient(tracking_uri=f"sqlite:///{cwd / 'mlflow.db'}")
     runs_before = {r.info.run_id for e in c.search_experiments() for r in c.search_runs([e.experiment_id])}
     deployed_alias = "models:/lever-flow-policy@deployed"  # set by the workflow's deploy
-    bad = run_in(cwd, "deploy", deployed_alias, "-S", "deploy.hardware.max_step=-1")
+    bad = lever_flow(cwd, "deploy", deployed_alias, "-S", "deploy.hardware.max_step=-1")
     assert "lever-flow deploy -S deploy.hardware.max_step=-1: " in one_error_line(bad)
-    unknown = one_error_line(run_in(cwd, "deploy", "models:/lever-flow-policy@nope"))
+    unknown = one_error_line(lever_flow(cwd, "deploy", "models:/lever-flow-policy@nope"))
     assert unknown.startswith("error: models:/lever-flow-policy@nope: ")
     runs_after = {r.info.run_id for e in c.search_experiments() for r in c.search_runs([e.experiment_id])}
     assert runs_after == runs_before  # refused before any run started
 
     # one short episode: the paper's five take a minute
     one_episode = ("-S", "deploy.task.horizon=5", "-S", "deploy.episodes=[{start: home, lever_angle: 0.5}]")
-    deployed = run_in(cwd, "deploy", deployed_alias, *one_episode)
+    deployed = lever_flow(cwd, "deploy", deployed_alias, *one_episode)
     assert deployed.returncode == 0, deployed.stderr[-2000:]
     run = c.get_run(deployed.stdout.strip().splitlines()[-1].split()[-1])
     assert run.info.status == "FINISHED" and c.get_experiment(run.info.experiment_id).name == "deploys"
@@ -593,7 +588,7 @@ def test_deploy_runs_a_registered_policy_on_the_emulator_outside_any_workflow(ti
     assert "deploy/success_rate" in run.data.metrics
     assert "episodes/episodes.json" in [a.path for a in c.list_artifacts(run.info.run_id, "episodes")]
     assert c.get_model_version("lever-flow-policy", "1").tags["deploy_run"] == run.info.run_id
-    listed = run_in(cwd, "runs").stdout.splitlines()  # newest first: the deploy, then the workflow run
+    listed = lever_flow(cwd, "runs").stdout.splitlines()  # newest first: the deploy, then the workflow run
     assert listed[0].startswith(
         f"{run.info.run_id}  deploy models:/lever-flow-policy@deployed (lever-flow-policy/1)  FINISHED  "
     )

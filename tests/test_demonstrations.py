@@ -299,10 +299,11 @@ stages:
 
 
 @pytest.fixture
-def engine(tmp_path, monkeypatch):
+def engine(tmp_path, monkeypatch, new_store):
     """The engine in-process on a temporary store, and the tiny workflow's file."""
     from lever_flow.workflow import engine
 
+    new_store(tmp_path)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")  # restored afterwards
     (tmp_path / "demos.yaml").write_text(WORKFLOW)
@@ -507,7 +508,7 @@ TRAIN = "  t:\n    kind: train\n    needs: [d]\n"
         ),
     ],
 )
-def test_bad_demonstration_input_is_one_line_exit_2(tmp_path, monkeypatch, content, overrides, message):
+def test_bad_demonstration_input_is_one_line_exit_2(tmp_path, content, overrides, message):
     assert yaml.safe_load(content)  # the row is valid YAML: what is refused is its content
-    assert_refused(tmp_path, monkeypatch, content, overrides, message, ["run", "--dry-run"])
+    assert_refused(tmp_path, content, overrides, message, ["run", "--dry-run"])
     assert not (tmp_path / "mlflow.db").exists()

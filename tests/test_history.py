@@ -130,23 +130,18 @@ REMEMBERING = (
 
 
 def test_a_policy_with_memory_is_logged_wider_deploys_on_the_emulated_arm_and_is_explained_by_feature(
-    tmp_path,
+    tmp_path, new_store
 ):
-    import os
-    import subprocess
-    import sys
     from pathlib import Path
 
+    from helpers import lever_flow
     from mlflow.tracking import MlflowClient
 
     from lever_flow.explain.attributions import Attributions
 
     (tmp_path / "remembering.yaml").write_text(REMEMBERING)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
-    result = subprocess.run(
-        [str(Path(sys.executable).parent / "lever-flow"), "run", "remembering.yaml"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+    new_store(tmp_path)
+    result = lever_flow(tmp_path, "run", "remembering.yaml")
     assert result.returncode == 0, result.stderr[-2000:]
     c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     runs = {r.info.run_name: r for r in c.search_runs(["1"])}

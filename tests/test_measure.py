@@ -1,13 +1,9 @@
 """Measuring the connected arm (``lever-flow measure``): on the emulator as a reality profile, the measurement
 recovers that profile's latency and stiffness, names it, and logs it; the arm ends with its torque off."""
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from helpers import lever_flow
 from mlflow.tracking import MlflowClient
 
 from envs.emulator.process import EmulatorProcess
@@ -16,8 +12,6 @@ from envs.hardware.robot import HardwareConfig
 from envs.hardware.sim import HardwareSim
 from envs.reality import FTDI_LATENCY_TIMER, PROFILES
 from lever_flow import tracking
-
-LEVER_FLOW = str(Path(sys.executable).parent / "lever-flow")
 
 
 def _measured(reality: str) -> tuple[measure.ArmMeasurement, list[str]]:
@@ -47,12 +41,9 @@ def test_the_measurement_recovers_an_emulated_profiles_latency_and_stiffness_wit
     assert said[-5:] == [f"torque {i} off" for i in (11, 12, 13, 14, 15)]
 
 
-def test_the_command_logs_the_measurement_with_its_plot_and_names_the_nearest_profile(tmp_path):
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
-    result = subprocess.run(
-        [LEVER_FLOW, "measure", "-S", "deploy.emulator_reality=soft_servos"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+def test_the_command_logs_the_measurement_with_its_plot_and_names_the_nearest_profile(tmp_path, new_store):
+    new_store(tmp_path)
+    result = lever_flow(tmp_path, "measure", "-S", "deploy.emulator_reality=soft_servos", timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "nearest reality profile: soft_servos" in result.stdout
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
@@ -66,10 +57,7 @@ def test_the_command_logs_the_measurement_with_its_plot_and_names_the_nearest_pr
 
 
 def test_a_bad_setting_is_refused_in_one_line_before_anything_moves(tmp_path):
-    result = subprocess.run(
-        [LEVER_FLOW, "measure", "-S", "deploy.emulator_reality=glass"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    result = lever_flow(tmp_path, "measure", "-S", "deploy.emulator_reality=glass", timeout=120)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "glass" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "mlflow.db").exists()

@@ -1,5 +1,6 @@
 """What a store keeps: a later command never rewrites a finished record, a copied store writes only inside
-itself, and a stopped sweep's run resumes to the end. The CLI in subprocesses, checked in the store."""
+itself, and a stopped sweep's run resumes to the end. The CLI in this process, and in processes of its own
+where they are stopped, killed or run at once; checked in the store."""
 
 import os
 import shutil
@@ -10,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import lever_flow
 from mlflow.tracking import MlflowClient
 from tiny import DEPLOY_STAGE, PRETRAIN_STAGE
 
@@ -39,13 +41,6 @@ def as_in_a_terminal() -> None:
 def environment() -> dict[str, str]:
     """The store in the command's folder; its lines as it prints them (stopped when it says "running")."""
     return {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")} | {"PYTHONUNBUFFERED": "1"}
-
-
-def lever_flow(cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [str(BIN / "lever-flow"), *args], cwd=cwd, capture_output=True, text=True, timeout=600,
-        env=environment(),
-    )  # fmt: skip
 
 
 def start(cwd: Path, *args: str) -> subprocess.Popen:
@@ -79,9 +74,10 @@ def every_run(cwd: Path) -> list:
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory) -> tuple[Path, str]:
+def finished(tmp_path_factory, new_store) -> tuple[Path, str]:
     """A finished workflow run of WORKFLOW in a store of its own: the folder and the run's id."""
     cwd = tmp_path_factory.mktemp("records")
+    new_store(cwd)
     (cwd / "records.yaml").write_text(WORKFLOW)
     result = lever_flow(cwd, "run", "records.yaml")
     assert result.returncode == 0, result.stderr[-2000:]
@@ -183,7 +179,10 @@ def walk(c: MlflowClient, run_id: str, folder: str | None = None) -> list[str]:
 SWEPT = "name: records\nstages:\n" + PRETRAIN_STAGE.replace("epochs: 1,", "epochs: 30,")
 
 
-def test_a_sweep_stopped_by_ctrl_c_resumes_one_of_its_runs_to_finished_with_its_own_parameters(tmp_path):
+def test_a_sweep_stopped_by_ctrl_c_resumes_one_of_its_runs_to_finished_with_its_own_parameters(
+    tmp_path, new_store
+):
+    new_store(tmp_path)
     (tmp_path / "records.yaml").write_text(SWEPT)
     sweep = start(tmp_path, "sweep", "records.yaml", "--seeds", "2", "-S", "pretrain.eval_episodes=1")
     out, err = stop_once(sweep, "    pretrain: running", signal.SIGINT, after="[2/2]", wait=2.0)  # seed 1's
@@ -193,7 +192,7 @@ def test_a_sweep_stopped_by_ctrl_c_resumes_one_of_its_runs_to_finished_with_its_
     resume = ("run", "records.yaml", "--resume", killed.info.run_id)
     refused = lever_flow(tmp_path, *resume, "-S", "pretrain.agent.epochs=2")  # the run keeps its own
     assert refused.returncode == 2 and "a resumed run keeps its parameters" in refused.stderr, refused.stderr
-    two = [start(tmp_path, *resume), start(tmp_path, *resume)]  # both at once: one goes ahead
+    two = [start(tmp_path, *resume), start(tmp_path, *resume)]  # both at once, each its own: one goes ahead
     results = [two[0].communicate(timeout=600), two[1].communicate(timeout=600)]
     codes = [process.returncode for process in two]
     assert sorted(codes) == [0, 2], [err[-1500:] for _, err in results]
@@ -285,8 +284,6 @@ def test_a_deploy_killed_outright_leaves_its_scratch_folder_to_the_next_command_
     deploy.kill()  # kill -9: nothing in the process can clean up
     deploy.wait(timeout=30)
     assert list(scratch.glob("lever-flow-*"))  # left behind...
-    listed = subprocess.run(
-        [str(BIN / "lever-flow"), "runs"], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
-    )
+    listed = lever_flow(cwd, "runs", env={"TMPDIR": str(scratch)}, timeout=120)
     assert listed.returncode == 0, listed.stderr[-2000:]
     assert list(scratch.glob("lever-flow-*")) == []  # ...until the next command, as its runs are

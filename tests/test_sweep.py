@@ -1,5 +1,5 @@
-"""Sweeps end to end: the CLI in a subprocess on a tiny two-stage workflow, serially and on a real local Ray,
-checked in the MLflow store; the grid's parsing in-process."""
+"""Sweeps end to end: the CLI on a tiny two-stage workflow, serially (in this process) and on a real local
+Ray (in a process of its own), checked in the MLflow store; the grid's parsing in-process."""
 
 import json
 import os
@@ -10,7 +10,7 @@ import textwrap
 import time
 
 import pytest
-from helpers import PRETRAIN, client, lever_flow, runs_of, tiny
+from helpers import PRETRAIN, client, lever_flow, lever_flow_process, runs_of, tiny
 
 from lever_flow.sweep import NO_GRID, Variant, expand, parse_grid, split_values, sweep_overrides
 from lever_flow.workflow.errors import WorkflowError
@@ -93,23 +93,18 @@ def test_a_bad_grid_is_refused(sets, message):
         (("--executor", "ray", "--ray-address", "127.0.0.1:1"), "--ray-address 127.0.0.1:1: no Ray there"),
     ],
 )
-def test_bad_sweep_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, args, message):
-    from typer.testing import CliRunner
-
-    from lever_flow.cli import app
-
-    monkeypatch.chdir(tmp_path)  # in-process: refused before anything heavy is imported
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    result = CliRunner().invoke(app, ["sweep", tiny(tmp_path), *args])
+def test_bad_sweep_input_is_one_line_exit_2_and_no_run(tmp_path, args, message):
+    result = lever_flow(tmp_path, "sweep", tiny(tmp_path), *args)
     lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert result.exit_code == 2 and len(lines) == 1 and message in lines[0], result.output
+    assert result.returncode == 2 and len(lines) == 1 and message in lines[0], result.stdout + result.stderr
     assert not (tmp_path / "mlflow.db").exists()
 
 
 @pytest.fixture(scope="module")
-def swept(tmp_path_factory):
+def swept(tmp_path_factory, new_store):
     """Two grid points x two seeds, serially: the emulated deploys finish, those on no hardware fail."""
     cwd = tmp_path_factory.mktemp("sweep")
+    new_store(cwd)
     result = lever_flow(cwd, "sweep", tiny(cwd), *GRID)
     return cwd, sweep_id_of(result), result
 
@@ -203,10 +198,13 @@ def test_rerunning_a_sweep_redoes_only_what_failed(swept):
     assert "pretrain: running" not in again.stdout
 
 
-def test_a_sweep_on_a_local_ray_runs_its_variants_as_tasks(tmp_path):
+def test_a_sweep_on_a_local_ray_runs_its_variants_as_tasks(tmp_path, new_store):
     # the emulated deploy finishes; the one on a serial port that is not there fails as it starts
     grid = ("-S", "deploy.emulate=true,false")
-    result = lever_flow(tmp_path, "sweep", tiny(tmp_path), *grid, "--executor", "ray")
+    new_store(tmp_path)
+    # in a process of its own: Ray's driver sets its SIGTERM handler, exit hooks and fault handler in the
+    # process it starts in
+    result = lever_flow_process(tmp_path, "sweep", tiny(tmp_path), *grid, "--executor", "ray")
     assert result.returncode == 1, result.stderr[-2000:]
     assert "2 runs submitted to Ray (2 CPUs, 1 a run)" in result.stdout
     [line] = error_lines(result)
@@ -233,7 +231,8 @@ CTRL_C = textwrap.dedent(
 )
 
 
-def test_ctrl_c_stops_the_ray_tasks_and_leaves_no_run_running(tmp_path):
+def test_ctrl_c_stops_the_ray_tasks_and_leaves_no_run_running(tmp_path, new_store):
+    new_store(tmp_path)
     env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_")}
     args = [
         "sweep",

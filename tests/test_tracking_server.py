@@ -14,7 +14,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 import pytest
-from helpers import BIN, SMOKE, lever_flow
+from helpers import BIN, SMOKE, lever_flow, lever_flow_process
 from mlflow.tracking import MlflowClient
 from servers import free_port, wait_until_healthy
 
@@ -53,7 +53,8 @@ def smoke_on_server(server, tmp_path_factory):
     url, artifacts = server
     cwd = tmp_path_factory.mktemp("client")
     workers = "pretrain.collector={workers: 2, backend: multiprocess}"
-    result = lever_flow(cwd, "run", str(SMOKE), "-S", workers, "--tracking-uri", url)
+    # in a process of its own: the collector's worker processes start from the command's process
+    result = lever_flow_process(cwd, "run", str(SMOKE), "-S", workers, "--tracking-uri", url)
     assert result.returncode == 0, result.stderr[-2000:]
     run_id = result.stdout.strip().splitlines()[-1].split()[-1]
     c = MlflowClient(tracking_uri=url)

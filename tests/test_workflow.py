@@ -1,4 +1,5 @@
-"""Workflows end to end through the CLI, into a temporary MLflow store, checked with MlflowClient."""
+"""Workflows end to end through the CLI (in this process, but where a process of its own is the point),
+into a temporary MLflow store, checked with MlflowClient."""
 
 import json
 import resource
@@ -188,15 +189,11 @@ def test_every_train_stage_reviews_the_paper_test_episodes(smoke):
 
 
 def headless_view(cwd: Path, *args: str, store: str = "mlflow.db"):
-    """``lever-flow view`` with no display (it prints where the recording is instead of opening it), run
-    in-process on the smoke store: a fresh interpreter per call would cost seconds of imports."""
-    from typer.testing import CliRunner
-
-    from lever_flow.cli import app
-
+    """``lever-flow view`` in ``cwd`` with no display (it prints where the recording is instead of opening
+    it)."""
     uri = f"sqlite:///{cwd / store}"
     no_display = {"DISPLAY": None, "WAYLAND_DISPLAY": None}
-    return CliRunner().invoke(app, ["view", *args, "--tracking-uri", uri], env=no_display)
+    return lever_flow(cwd, "view", *args, "--tracking-uri", uri, env=no_display)
 
 
 def stage_run(cwd: Path, run_id: str, stage: str):
@@ -215,9 +212,8 @@ def rrd_print(path: Path) -> str:
     return printed.stdout
 
 
-def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monkeypatch):
+def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke):
     cwd, run_id, _ = smoke
-    monkeypatch.chdir(cwd)
     deploy, pretrain = (stage_run(cwd, run_id, s).info.run_id for s in ("deploy", "pretrain"))
     # a workflow run opens the first episode of its last stage with recordings unless --stage and
     # --episode say otherwise
@@ -226,27 +222,25 @@ def test_view_prints_the_recording_of_a_stage_episode_when_headless(smoke, monke
         ((run_id, "--stage", "pretrain", "--episode", "4"), pretrain, "test_episodes", 4),
     ]:
         result = headless_view(cwd, *args)
-        assert result.exit_code == 0, result.output
+        assert result.returncode == 0, result.stderr
         path = Path(result.stdout.strip().splitlines()[-1])
         assert path.is_file() and path.name == f"episode_{episode}.rrd"
         assert f"{stage}/{folder}/{episode}" in rrd_print(path)
 
 
-def test_view_of_an_explain_stage_opens_the_explained_replay_with_its_attributions(smoke, monkeypatch):
+def test_view_of_an_explain_stage_opens_the_explained_replay_with_its_attributions(smoke):
     cwd, run_id, _ = smoke
-    monkeypatch.chdir(cwd)
     deploy = stage_run(cwd, run_id, "deploy").info.run_id
     result = headless_view(cwd, run_id, "--stage", "explain")
-    assert result.exit_code == 0, result.output
+    assert result.returncode == 0, result.stderr
     replay, attributions = (Path(line) for line in result.stdout.strip().splitlines()[-2:])
     assert replay.name == "episode_0.rrd" and attributions.name == "attributions.rrd"
     for path in (replay, attributions):  # one recording id: the viewer shows them as one recording
         assert f"{deploy}/episodes/0" in rrd_print(path)
 
 
-def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke, monkeypatch):
+def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke):
     cwd, run_id, _ = smoke
-    monkeypatch.chdir(cwd)
     pretrain = stage_run(cwd, run_id, "pretrain").info.run_id
     for args, message in [
         (("0123abcd",), "no run '0123abcd'"),
@@ -255,10 +249,10 @@ def test_view_of_a_bad_run_stage_or_episode_is_one_line_exit_2(smoke, monkeypatc
     ]:
         result = headless_view(cwd, *args)
         lines = [line for line in result.stderr.splitlines() if line.strip()]
-        assert result.exit_code == 2 and len(lines) == 1 and message in lines[0], result.output
+        assert result.returncode == 2 and len(lines) == 1 and message in lines[0], result.stderr
         assert result.stdout == ""
     missing = headless_view(cwd, run_id, store="elsewhere.db")
-    assert missing.exit_code == 2 and "there is no MLflow store at" in missing.stderr
+    assert missing.returncode == 2 and "there is no MLflow store at" in missing.stderr
     assert not (cwd / "elsewhere.db").exists()
 
 
@@ -365,24 +359,19 @@ def test_an_unchanged_rerun_is_cached_and_force_reruns_a_stage(smoke):
     assert listing.returncode == 0 and "CACHED" in listing.stdout and "smoke" in listing.stdout
 
 
-def test_a_workflow_file_that_is_not_utf8_is_one_line_naming_its_line(tmp_path, monkeypatch):
-    from typer.testing import CliRunner
-
-    from lever_flow.cli import app
-
-    monkeypatch.chdir(tmp_path)
+def test_a_workflow_file_that_is_not_utf8_is_one_line_naming_its_line(tmp_path):
     (tmp_path / "latin.yaml").write_bytes(
         "name: x\ndescription: caf\xe9\nstages:\n  a: {kind: train}\n".encode("latin-1")
     )
-    result = CliRunner().invoke(app, ["run", "latin.yaml", "--dry-run"])
+    result = lever_flow(tmp_path, "run", "latin.yaml", "--dry-run")
     assert (
-        result.exit_code == 2 and result.stderr.strip() == "error: latin.yaml:2: not UTF-8 text (byte 0xe9)"
-    )
+        result.returncode == 2 and result.stderr.strip() == "error: latin.yaml:2: not UTF-8 text (byte 0xe9)"
+    ), result.stderr
 
 
-def test_an_unsafe_limit_is_refused_by_a_dry_run_too(tmp_path, monkeypatch):
+def test_an_unsafe_limit_is_refused_by_a_dry_run_too(tmp_path):
     message = "stages.d.params.hardware: max_step=-1.0 must be positive and at most 0.5"
-    assert_refused(tmp_path, monkeypatch, DEPLOY, ["d.hardware.max_step=-1"], message, ["run", "--dry-run"])
+    assert_refused(tmp_path, DEPLOY, ["d.hardware.max_step=-1"], message, ["run", "--dry-run"])
 
 
 DEPLOY = "name: x\nstages:\n  a: {kind: train}\n  d:\n    kind: deploy\n    needs: [a]\n"
@@ -642,10 +631,8 @@ EXPLAIN = DEPLOY + "  e:\n    kind: explain\n    needs: [d]\n"
         ),
     ],
 )
-def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, monkeypatch, content, overrides, message):
-    # in this process (the CLI's app, as a user's shell would reach it but without ~2 s of imports per row;
-    # the tests above and tests/test_cli.py run the console script itself), on the default store in tmp_path
-    assert_refused(tmp_path, monkeypatch, content, overrides, message, ["run"])
+def test_bad_input_is_one_line_exit_2_and_no_run(tmp_path, content, overrides, message):
+    assert_refused(tmp_path, content, overrides, message, ["run"])  # on the default store in tmp_path
     assert not (tmp_path / "mlflow.db").exists() or not runs_of(tmp_path)
 
 
@@ -770,11 +757,12 @@ def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_c
     assert finetune.backend == "mujoco" and finetune.task.randomization.enabled
 
 
-def _engine_in(tmp_path, monkeypatch):
+def _engine_in(tmp_path, monkeypatch, new_store):
     """The engine in-process on a temporary store, with a stage runner we can make fail."""
     from lever_flow.workflow import engine
     from lever_flow.workflow.loader import load_workflow
 
+    new_store(tmp_path)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")  # restored afterwards
     real = engine._stage_runner
@@ -801,9 +789,9 @@ def _engine_in(tmp_path, monkeypatch):
     ("exception", "status"), [(RuntimeError("boom"), "FAILED"), (KeyboardInterrupt(), "KILLED")]
 )
 def test_a_failed_or_interrupted_workflow_is_marked_and_resumes_from_its_first_unfinished_stage(
-    tmp_path, monkeypatch, exception, status
+    tmp_path, monkeypatch, new_store, exception, status
 ):
-    engine, loaded, failure = _engine_in(tmp_path, monkeypatch)
+    engine, loaded, failure = _engine_in(tmp_path, monkeypatch, new_store)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     failure["exception"] = exception
     with pytest.raises(type(exception)):
@@ -866,7 +854,8 @@ def test_a_missing_upstream_artefact_is_one_line_and_starts_no_run(smoke):
     assert len(runs_of(cwd)) == before
 
 
-def test_runs_says_there_are_none_in_a_store_with_only_another_tools_runs(tmp_path):
+def test_runs_says_there_are_none_in_a_store_with_only_another_tools_runs(tmp_path, new_store):
+    new_store(tmp_path)
     c = client(tmp_path)
     c.set_terminated(c.create_run("0").info.run_id)  # e.g. a notebook's run in the Default experiment
     result = lever_flow(tmp_path, "runs")
@@ -922,7 +911,10 @@ def on_a_full_disk() -> None:
     resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, hard))
 
 
-def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_its_runs_failed(tmp_path):
+def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_its_runs_failed(
+    tmp_path, new_store
+):
+    new_store(tmp_path)  # 1 MB: the store's small files still fit
     workflow = tmp_path / "tiny.yaml"
     workflow.write_text(
         "name: tiny\nstages:\n  pretrain:\n    kind: train\n    params:\n"
@@ -930,7 +922,7 @@ def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_i
         "              batch_size: 16}\n"
         "      eval_episodes: 2\n      task: {horizon: 10}\n"
     )
-    result = subprocess.run(
+    result = subprocess.run(  # the limit is on a process: the command's own
         [str(BIN / "lever-flow"), "run", str(workflow)],
         cwd=tmp_path,
         capture_output=True,
@@ -948,13 +940,14 @@ def test_a_stage_that_cannot_write_to_a_full_disk_fails_in_one_line_and_leaves_i
 
 
 def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as_mlflow_logged_it(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, new_store
 ):
     from envs.pybullet_sim import LeverPyBulletEnv
     from lever_flow.workflow import engine
     from lever_flow.workflow.loader import load_workflow
     from lever_flow.workflow.stages import train as train_stage
 
+    new_store(tmp_path)
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
@@ -980,7 +973,7 @@ def test_the_grasp_start_share_a_workflow_sets_reaches_every_env_of_its_stage_as
 
 
 def test_deploy_and_explain_load_the_policy_model_a_train_run_logged_and_name_a_run_without_one(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, new_store
 ):
     from envs.task import REWARD_RANGE
     from lever_flow import tracking
@@ -990,6 +983,7 @@ def test_deploy_and_explain_load_the_policy_model_a_train_run_logged_and_name_a_
     from lever_flow.workflow.errors import WorkflowError
     from lever_flow.workflow.stages.train import log_policy
 
+    new_store(tmp_path)
     monkeypatch.chdir(tmp_path)
     tracking.configure(f"sqlite:///{tmp_path / 'mlflow.db'}")
     agent = Agent(AgentConfig(hidden_sizes=(8,)), 19, 1, 4, 5, REWARD_RANGE)
