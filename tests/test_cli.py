@@ -254,7 +254,7 @@ def test_ui_on_a_port_in_use_says_so_in_one_line(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        # a real port: were it not refused, `mlflow ui` would start, in a process that times out
+        # it binds a real port, as a server would: in a process of its own
         said = one_error_line(lever_flow_process(tmp_path, "ui", "--port", port, timeout=300))
     assert said.startswith(f"error: --port {port}: cannot serve on 127.0.0.1:{port} (Address already in use)")
 
