@@ -53,7 +53,7 @@ def smoke_on_server(server, tmp_path_factory):
     url, artifacts = server
     cwd = tmp_path_factory.mktemp("client")
     workers = "pretrain.collector={workers: 2, backend: multiprocess}"
-    # in a process of its own: the collector's worker processes start from the command's process
+    # in a process of its own: its collector starts worker processes from it, setting its start method
     result = lever_flow_process(cwd, "run", str(SMOKE), "-S", workers, "--tracking-uri", url)
     assert result.returncode == 0, result.stderr[-2000:]
     run_id = result.stdout.strip().splitlines()[-1].split()[-1]
