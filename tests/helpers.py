@@ -71,6 +71,8 @@ def lever_flow(cwd: Path | str | None, *args, timeout: float = 600, env: dict[st
     from lever_flow.cli import app
 
     args = [str(arg) for arg in args]
+    active = mlflow.active_run()  # a command of its own process starts with none
+    assert active is None, f"MLflow run {active.info.run_id} is active before lever-flow {' '.join(args)}"
     before = {
         "environ": dict(os.environ),
         "cwd": os.getcwd(),
