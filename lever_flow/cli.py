@@ -780,8 +780,13 @@ def runs(
 def console_script() -> None:
     """``lever-flow``."""
     stopping.stop_like_ctrl_c()
-    with stopping.scratch_directory():
-        app()
+    try:
+        with stopping.scratch_directory():
+            app()
+    except SystemExit as done:
+        if stopping.stopped():
+            stopping.exit_within_grace(done.code if isinstance(done.code, int) else stopping.exit_code())
+        raise
 
 
 if __name__ == "__main__":

@@ -16,7 +16,9 @@ import contextlib
 import os
 import shutil
 import signal
+import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +29,7 @@ _received = signal.SIGINT  # what a KeyboardInterrupt stands for when no handler
 FRAGILE_MODULES = ("sqlalchemy", "sqlite3", "alembic", "pybullet_utils")
 RETRY_S = 0.02  # how often a deferred stop looks again whether the main thread has left the fragile code
 LONGEST_DEFERRAL_S = 10.0  # a stop is raised after this long even inside fragile code: it must stop
+EXIT_GRACE_S = 10.0  # a stopped command still running this long after its last line exits at once
 _stopped_at: float | None = None  # when the first stop signal arrived
 _pending = False  # a stop has arrived and waits for the main thread to leave fragile code
 
@@ -77,6 +80,28 @@ def _in_fragile_code(frame) -> bool:
             return True
         frame = frame.f_back
     return False
+
+
+def stopped() -> bool:
+    """Whether a stop signal has arrived."""
+    return _stopped_at is not None
+
+
+def exit_within_grace(code: int) -> None:
+    """Exit with ``code`` at the latest ``EXIT_GRACE_S`` from now, as a stopped command ends. Its runs are
+    ended and its folders removed by then, and Python's shutdown only joins the threads left; but a thread
+    can wait forever for an import lock that the stop cut in the main thread (MLflow's threads import as they
+    go), and the command would hang after its last line."""
+
+    def exit_now() -> None:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(code)
+
+    timer = threading.Timer(EXIT_GRACE_S, exit_now)
+    timer.daemon = True  # the normal shutdown, when it ends in time, does not wait for it
+    timer.start()
 
 
 def exit_code() -> int:

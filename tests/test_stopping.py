@@ -82,3 +82,27 @@ def test_a_stop_signal_while_pybullet_connects_lands_once_the_client_is_whole():
     # it lands once the main thread has left pybullet's client: in the simulator's build or just after it
     assert stopped.stdout.splitlines()[-1] == "stopped by SIGTERM", stopped.stderr
     assert "Traceback" not in stopped.stderr and "Exception ignored" not in stopped.stderr
+
+
+STUCK_AT_EXIT = """\
+import os, signal, sys, threading
+from lever_flow import stopping
+
+stopping.stop_like_ctrl_c()
+stopping.EXIT_GRACE_S = 1.0
+held = threading.Lock()
+held.acquire()  # as an import lock a stop cut in the main thread stays held
+threading.Thread(target=held.acquire).start()  # a thread that waits for it: Python's shutdown joins it
+try:
+    os.kill(os.getpid(), signal.SIGTERM)
+    threading.Event().wait(5)
+except KeyboardInterrupt as stop:
+    print(stop, flush=True)
+    stopping.exit_within_grace(stopping.exit_code())
+    sys.exit(stopping.exit_code())
+"""
+
+
+def test_a_stopped_command_whose_threads_wait_forever_still_exits_with_the_stop_s_code():
+    ended = run_script(STUCK_AT_EXIT)
+    assert ended.returncode == 143 and ended.stdout.splitlines() == ["stopped by SIGTERM"], ended.stderr
