@@ -136,7 +136,7 @@ def mean_of(losses: list[dict[str, float]], name: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def test_seeds(config: AgentConfig, epoch: int) -> list[int]:
+def epoch_test_seeds(config: AgentConfig, epoch: int) -> list[int]:
     """Seeds of the deterministic test episodes at the end of ``epoch``: seeds no training episode uses."""
     first = TEST_SEED_OFFSET + config.seed * 10_000 + epoch * config.test_episodes
     return list(range(first, first + config.test_episodes))
@@ -271,7 +271,7 @@ def train(
                 times["collect"] = time.perf_counter() - epoch_start
             # 4. deterministic test episodes on held-out seeds
             agent.epoch += 1
-            success = evaluate(agent.policy, test_envs, test_seeds(config, agent.epoch))
+            success = evaluate(agent.policy, test_envs, epoch_test_seeds(config, agent.epoch))
             times["epoch"] = time.perf_counter() - epoch_start
             metrics = epoch_metrics(agent, success, losses, times, threads)
             result.history.append(metrics)
