@@ -41,7 +41,8 @@ def test_a_record_holds_every_step_and_the_paper_initial_conditions(records):
     assert np.array_equal(record.rewards == 0, record.errors[1:] < record.threshold)
 
 
-def test_records_survive_saving_and_mlflow(records, tmp_path):
+def test_records_survive_saving_and_mlflow(records, tmp_path, new_store):
+    new_store(tmp_path)
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
     experiment = mlflow.create_experiment("t", artifact_location=str(tmp_path / "mlruns"))
     with mlflow.start_run(experiment_id=experiment) as run:

@@ -174,10 +174,11 @@ WORKFLOW = {
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
+def store(tmp_path_factory, new_store):
     """A workflow run whose deploy stage finished: five MuJoCo episodes of a policy whose actor is one
     linear layer (then tanh), deployed from the policy model a train run logged."""
     root = tmp_path_factory.mktemp("explain")
+    new_store(root)
     uri = f"sqlite:///{root / 'mlflow.db'}"
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(root)

@@ -51,9 +51,10 @@ def records():
 
 
 @pytest.fixture(scope="module")
-def logged(records, tmp_path_factory):
+def logged(records, tmp_path_factory, new_store):
     """The five test episodes logged into a run of a temporary store, and that run's artefact folder."""
     root = tmp_path_factory.mktemp("review")
+    new_store(root)
     mlflow.set_tracking_uri(f"sqlite:///{root / 'mlflow.db'}")
     experiment = mlflow.create_experiment("review", artifact_location=str(root / "mlruns"))
     with mlflow.start_run(experiment_id=experiment) as run:
@@ -177,10 +178,11 @@ def test_gripper_changes_are_the_oracle_closing_on_the_handle_then_letting_go(re
 
 
 def test_the_episodes_dataset_declares_its_columns_types_without_a_warning_and_a_missing_seed_as_nan(
-    records, tmp_path
+    records, tmp_path, new_store
 ):
     import warnings
 
+    new_store(tmp_path)
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
     dataset = episodes_dataset(records, "the paper's test episodes")
     with warnings.catch_warnings():

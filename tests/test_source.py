@@ -71,12 +71,15 @@ def test_the_same_code_installed_outside_git_has_the_hash_it_has_in_the_checkout
     assert key == source.content_hash_of(checkout_copy(tmp_path))
 
 
-def test_a_code_change_reruns_a_train_stage_that_unchanged_code_takes_from_the_cache(tmp_path, monkeypatch):
+def test_a_code_change_reruns_a_train_stage_that_unchanged_code_takes_from_the_cache(
+    tmp_path, monkeypatch, new_store
+):
     from lever_flow.workflow import engine
     from lever_flow.workflow.loader import load_workflow
 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "w.yaml").write_text("name: cache-code\nstages:\n" + PRETRAIN_STAGE)
+    new_store(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
 
     def run(code: str) -> list[str]:
