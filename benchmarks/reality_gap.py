@@ -50,7 +50,8 @@ def load(source: str, workdir: str):
 
 
 class ScaledJoints(torch.nn.Module):
-    """``policy`` with its joint actions (the first three) times ``gain``, clipped to the action range."""
+    """``policy`` with its joint actions times ``gain``, clipped to the action range; the gripper's command,
+    the last action (``envs.task.ACTION_NAMES``), is left as it is."""
 
     def __init__(self, policy: torch.nn.Module, gain: float):
         super().__init__()
@@ -59,7 +60,7 @@ class ScaledJoints(torch.nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         action = self.policy(state).clone()
-        action[..., :3] = (action[..., :3] * self.gain).clamp(-1.0, 1.0)
+        action[..., :-1] = (action[..., :-1] * self.gain).clamp(-1.0, 1.0)
         return action
 
 
