@@ -726,8 +726,10 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, workflow):
 def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_cycles():
     # the paper's table everywhere (AgentConfig's defaults); the budget read as the HER reference code's
     # cycles of 2 episodes (30 an epoch) at its 40 updates a cycle, as benchmarks/learning.py's cycles30
-    # measures it; its fine-tune (20 updates a cycle) changes only what the paper (and our replay share) says,
-    # and runs 15 epochs (900 episodes): at 10 it failed start poses a few mrad off home (docs/benchmarks.md)
+    # measures it; its fine-tune (20 updates a cycle) changes what the paper (and our replay share) says, and
+    # adds what holds on arms it never trained on: a memory of 2 actions, 5-step returns, a third of its
+    # episodes a step late, a quarter of each batch from the pretraining's replay, over 30 epochs (1,800
+    # episodes; docs/benchmarks.md, "Arms it never trained on")
     import dataclasses
 
     from envs.task import TaskConfig
@@ -747,14 +749,17 @@ def test_the_paper_workflow_trains_with_the_papers_table_on_its_budget_read_as_c
         if getattr(finetune.agent, f.name) != getattr(AgentConfig(), f.name)
     }
     assert changed == {
-        "epochs": 15,
+        "epochs": 30,
         **budget,
         "updates_per_cycle": 20,
         "lr_actor": 8e-4,
         "lr_critic": 8e-4,
-        "upstream_replay_share": 0.5,
+        "upstream_replay_share": 0.25,
+        "n_step": 5,
+        "previous_actions": 2,
     }
     assert finetune.backend == "mujoco" and finetune.task.randomization.enabled
+    assert finetune.task.randomization.action_delay_probability == 0.3
 
 
 def _engine_in(tmp_path, monkeypatch, new_store):

@@ -2,12 +2,12 @@
 # (envs/oracle.py) records episodes in PyBullet, half of them starting grasping as training episodes do; the
 # pretrain draws a share of every batch from them (HER-relabelled like the rest) and clones the oracle's
 # actions where its critic rates them above its own (the Q-filter), on 300 training episodes; then the
-# paper's fine-tune, deploy and explain. Unset parameters take the defaults of AgentConfig,
+# a MuJoCo fine-tune, deploy and explain. Unset parameters take the defaults of AgentConfig,
 # DemonstrationConfig and TaskConfig (the paper's, and ours for the demonstrations).
 name: demos
 description: >-
   demonstrate (PyBullet, 100 oracle episodes) -> pretrain (PyBullet, 10 x 30 episodes, with them) ->
-  finetune (MuJoCo, 900 episodes, as paper.yaml's) -> deploy -> explain
+  finetune (MuJoCo, 900 episodes) -> deploy -> explain
 stages:
   demonstrate:
     kind: demonstrate

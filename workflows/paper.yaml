@@ -8,11 +8,13 @@
 # benchmarks/learning.py on the same 100 held-out episodes (docs/benchmarks.md): read as 1,500 episodes no
 # seed reaches 0.95 (0.78-0.87); as 3,000 at 20 updates a cycle seeds 0-2 reach 0.98, 0.96, 0.98, but seed 0
 # misses one of the paper's five test episodes; as 3,000 at 40 seeds 0-2 reach 0.99, 1.00, 0.99.
-# The fine-tune (the paper's 300 episodes, read the same way: 600) runs 15 epochs (900), at 20 updates a
-# cycle: at 10 the policy solved the paper's five in MuJoCo, but not from start poses a few mrad off, as
-# the arm's reset leaves them (benchmarks/deploy_gap.py; randomised home poses train for them).
+# The fine-tune (the paper's 300 episodes, read the same way: 600) runs 30 epochs (1,800), at 20 updates a
+# cycle, and is where the policy learns to hold on arms it never trained on (the paper's own remedy:
+# randomised dynamics and a policy that can infer them; benchmarks/reality_gap.py, docs/benchmarks.md):
+# a third of its episodes apply each action a step late, the policy reads its last 2 actions, and its
+# targets are 5-step returns, which carry a home start's reward, 40-60 steps on, back in a fifth of the updates.
 name: paper
-description: pretrain (PyBullet, 50 x 60 episodes) -> finetune (MuJoCo, 900 episodes) -> deploy -> explain
+description: pretrain (PyBullet, 50 x 60 episodes) -> finetune (MuJoCo, 1,800 episodes) -> deploy -> explain
 stages:
   pretrain:
     kind: train
@@ -24,10 +26,11 @@ stages:
     needs: [pretrain]
     params:
       backend: mujoco
-      # half of every batch from the pretraining's replay (ours): the fine-tune then keeps what PyBullet taught
-      agent: {epochs: 15, episodes_per_epoch: 60, updates_per_cycle: 20, lr_actor: 8.0e-4, lr_critic: 8.0e-4,
-              upstream_replay_share: 0.5}
-      task: {randomization: {enabled: true}}
+      # a quarter of every batch from the pretraining's replay (ours), so that the fine-tune keeps what PyBullet
+      # taught; at half, those rows (an arm always on time) held it back on a late one (docs/benchmarks.md)
+      agent: {epochs: 30, episodes_per_epoch: 60, updates_per_cycle: 20, lr_actor: 8.0e-4, lr_critic: 8.0e-4,
+              upstream_replay_share: 0.25, n_step: 5, previous_actions: 2}
+      task: {randomization: {enabled: true, action_delay_probability: 0.3}}
   deploy:
     kind: deploy
     needs: [finetune]
