@@ -22,11 +22,13 @@ BACKEND_STORE_ENV = "LEVER_FLOW_TEST_BACKEND_STORE_URI"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(tmp_path_factory, new_store):
     """A real ``mlflow server`` (one worker) serving artefacts from its own directory; stopped after."""
     root = tmp_path_factory.mktemp("server")
     url, artifacts = f"http://127.0.0.1:{free_port()}", root / "artifacts"
-    backend = os.environ.get(BACKEND_STORE_ENV) or f"sqlite:///{root / 'mlflow.db'}"
+    backend = os.environ.get(BACKEND_STORE_ENV)
+    if not backend:
+        backend = f"sqlite:///{new_store(root)}"  # migrated once a session: the server starts on it
     log_path = root / "server.log"
     log = log_path.open("w")
     process = subprocess.Popen(
@@ -35,6 +37,9 @@ def server(tmp_path_factory):
         cwd=root,
         stdout=log,
         stderr=subprocess.STDOUT,
+        # without MLflow's job runner (GenAI jobs; lever-flow starts none), a process of its own that
+        # imports MLflow beside the server's and doubles its start
+        env=os.environ | {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
         start_new_session=True,  # its own process group: the server and its uvicorn worker stop together
     )
     try:
