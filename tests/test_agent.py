@@ -205,8 +205,16 @@ def test_learns_the_tiny_goal_env_within_seconds(algorithm):
 def test_a_seeded_training_learns_the_same_weights_with_one_torch_thread_or_two():
     # the paper's networks and batch, the sizes at which torch splits its kernels across threads: so the
     # training may take fewer threads while the cores are shared (lever_flow/threads.py) and still repeat
+    # (two cycles of ten updates: the second collects with the updated weights)
     config = dataclasses.replace(
-        TINY, hidden_sizes=(256, 256, 256), batch_size=256, epochs=1, adapt_threads=False
+        TINY,
+        hidden_sizes=(256, 256, 256),
+        batch_size=256,
+        epochs=1,
+        episodes_per_epoch=4,
+        updates_per_cycle=10,
+        test_episodes=1,
+        adapt_threads=False,
     )
     trained = []
     for threads in (1, 2):
