@@ -90,14 +90,18 @@ def test_train_resume_trains_a_checkpoint_on_to_its_epochs_with_its_own_settings
 
     path = tmp_path / "agent.pt"
     env = LeverPyBulletEnv()
-    save_checkpoint(make_agent(env, AgentConfig(seed=3, epochs=1, algorithm="td3")), path)  # untrained
+    # untrained, on a budget of seconds (the command's default epoch takes a quarter of a minute)
+    own = AgentConfig(
+        seed=3, epochs=1, algorithm="td3", episodes_per_epoch=2, updates_per_cycle=2, test_episodes=1
+    )
+    save_checkpoint(make_agent(env, own), path)
     env.close()
     result = lever_flow(None, "train", "--resume", "--checkpoint", str(path))
     assert result.returncode == 0, result.stderr
     assert f"resuming {path} at epoch 0 of 1" in result.stdout and "epoch   1" in result.stdout
     trained = read_checkpoint(path)
     assert trained["counters"]["epoch"] == 1 and trained["config"]["seed"] == 3
-    assert trained["config"]["algorithm"] == "td3"
+    assert trained["config"]["algorithm"] == "td3" and trained["config"]["episodes_per_epoch"] == 2
     result = lever_flow(None, "train", "--resume", "--checkpoint", str(path))  # finished: nothing more
     assert result.returncode == 0 and f"{path} is at epoch 1 of 1 already: nothing to train" in result.stdout
     assert read_checkpoint(path)["counters"] == trained["counters"]
