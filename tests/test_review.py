@@ -209,7 +209,8 @@ def test_a_deploy_stage_hands_on_the_index_its_review_writes():
     assert artefacts.DEPLOY_EPISODES == f"{artefacts.DEPLOY_EPISODES_DIR}/{EPISODES_INDEX}"
 
 
-def test_finding_an_explain_runs_recordings_loads_neither_shap_nor_the_stage_runners(tmp_path):
+def test_finding_an_explain_runs_recordings_loads_neither_shap_nor_the_stage_runners(tmp_path, new_store):
+    new_store(tmp_path)
     check = f"""
 import sys, mlflow
 from lever_flow import tracking

@@ -36,22 +36,22 @@ def run_script(script: str, *args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_a_stop_signal_inside_a_store_write_lands_after_it_and_the_run_is_marked_killed(tmp_path):
+def test_a_stop_signal_inside_a_store_write_lands_after_it_and_the_run_is_marked_killed(tmp_path, new_store):
     from mlflow.tracking import MlflowClient
 
-    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    store = f"sqlite:///{new_store(tmp_path)}"
     stopped = run_script(STORE_WRITE_STOPPED, store)
     assert stopped.stdout.splitlines() == ["write finished", "stopped by SIGTERM"], stopped.stderr[-2000:]
     (run,) = MlflowClient(store).search_runs(["0"])
     assert (run.info.status, run.data.metrics) == ("KILLED", {"written": 1.0})
 
 
-def test_a_second_ctrl_c_stops_at_once_even_inside_a_store_write(tmp_path):
+def test_a_second_ctrl_c_stops_at_once_even_inside_a_store_write(tmp_path, new_store):
     twice = STORE_WRITE_STOPPED.replace(
         "os.kill(os.getpid(), signal.SIGTERM)",
         "os.kill(os.getpid(), signal.SIGINT); time.sleep(0.1); os.kill(os.getpid(), signal.SIGINT)",
     )
-    stopped = run_script(twice, f"sqlite:///{tmp_path / 'mlflow.db'}")
+    stopped = run_script(twice, f"sqlite:///{new_store(tmp_path)}")
     assert stopped.stdout.splitlines() == ["stopped by SIGINT"], stopped.stderr[-2000:]
 
 
