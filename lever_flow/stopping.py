@@ -131,6 +131,13 @@ def _remove_left_behind() -> None:
             pass
 
 
+def work_folder() -> tempfile.TemporaryDirectory:
+    """A temporary folder for a stage's downloads and files, inside the command's scratch folder. A stop that
+    lands mid-download leaves MLflow's download threads writing into it, so its removal can fail: the scratch
+    folder's removal at exit takes what is left, and that failure must not take the stop's place."""
+    return tempfile.TemporaryDirectory(ignore_cleanup_errors=True)
+
+
 @contextlib.contextmanager
 def scratch_directory():
     """Every temporary folder the command makes (its own and its libraries'), in one folder removed however

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import mlflow
 
-from lever_flow import owners, source, threads, tracking
+from lever_flow import owners, source, stopping, threads, tracking
 from lever_flow.tracking import ERROR_TAG
 from lever_flow.workflow import artefacts
 from lever_flow.workflow.errors import Interrupted, StageFailed, WorkflowError, error_line
@@ -415,12 +415,11 @@ def workflow_of_run(run_id: str, overrides: tuple[str, ...] = (), tracking_uri: 
 
 def _logged_workflow(run_id: str, overrides: tuple[str, ...] = ()) -> LoadedWorkflow:
     """The ``workflow.yaml`` of workflow run ``run_id`` in the current store, loaded with ``overrides``."""
-    import tempfile
 
     from lever_flow.workflow.loader import load_workflow
 
     shown = f"<workflow run {run_id}>/{artefacts.WORKFLOW}"  # what messages should name
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         path = mlflow.artifacts.download_artifacts(
             run_id=run_id, artifact_path=artefacts.WORKFLOW, dst_path=workdir
         )

@@ -4,7 +4,6 @@ train stages that learn from them (Nair et al. 2018)."""
 from __future__ import annotations
 
 import functools
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +13,7 @@ from mlflow.data.dataset_source_registry import register_dataset_source
 from mlflow.data.numpy_dataset import NumpyDataset
 
 from envs import env_class
-from lever_flow import tracking
+from lever_flow import stopping, tracking
 from lever_flow.agent.loop import demonstration_seeds
 from lever_flow.episodes.demonstrations import Demonstrations, record
 from lever_flow.workflow import artefacts
@@ -75,7 +74,7 @@ def run_demonstrate_stage(params: DemonstrateParams, upstream: list[Upstream]) -
     seeds = demonstration_seeds(params.seed, params.demonstrations.episodes)
     demonstrations = record(functools.partial(env_class(params.backend), task), seeds)
     run_id = mlflow.active_run().info.run_id
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         path = Path(workdir) / Path(OUTPUT).name
         demonstrations.save(path)
         mlflow.log_artifact(str(path), artifact_path=Path(OUTPUT).parent.as_posix())

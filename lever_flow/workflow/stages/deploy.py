@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import tempfile
 from collections.abc import Iterator
 
 import mlflow
@@ -15,7 +14,7 @@ from envs.hardware.errors import HardwareError
 from envs.hardware.robot import HardwareConfig
 from envs.hardware.sim import hardware_env
 from envs.task import NonFiniteAction
-from lever_flow import owners, store, tracking
+from lever_flow import owners, stopping, store, tracking
 from lever_flow.agent.networks import StatePolicy
 from lever_flow.episodes import review
 from lever_flow.episodes.record import EpisodeRecord, run_episode
@@ -28,7 +27,7 @@ from lever_flow.workflow.schema import DeployParams
 def run_deploy_stage(params: DeployParams, upstream: list[Upstream]) -> dict[str, float]:
     """Run the episodes inside the active MLflow run and log them under ``episodes/``."""
     source = needed_upstream("deploy", upstream)
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         policy = registry.train_run_policy(source.run_id, workdir)
     return deploy_policy(params, policy, source.run_id)
 
@@ -76,7 +75,7 @@ def deploy_model(model_uri: str, params: DeployParams) -> tuple[str, dict[str, f
     in the ``deploys`` experiment, as a deploy stage would; the run's id and its metrics. The run ends
     FAILED (with the error's line) or KILLED (Ctrl-C, SIGTERM) when the deploy does."""
     train_run = registry.source_run(model_uri)
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         policy = registry.load_registered_policy(model_uri, workdir)
     experiment = tracking.experiment_id(
         store.DEPLOYS_EXPERIMENT, "policies from the Model Registry on the arm or its emulator"

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import tempfile
 import time
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import mlflow
 import numpy as np
 
 from envs.task import ACTION_NAMES, ACTION_SIZE, STATE_NAMES
-from lever_flow import tracking
+from lever_flow import stopping, tracking
 from lever_flow.agent import history
 from lever_flow.episodes.record import plain_json
 from lever_flow.episodes.review import load_episodes, recording_id
@@ -44,7 +43,7 @@ def run_explain_stage(params: ExplainParams, upstream: list[Upstream]) -> dict[s
     train_run = mlflow.get_run(deploy.run_id).data.tags.get(tracking.tag("policy_from"))
     if train_run is None:
         raise WorkflowError(f"deploy run {deploy.run_id} has no {tracking.tag('policy_from')} tag")
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         logged = registry.train_run_policy(train_run, workdir)
         policy = explain.explainable(logged)
         remembered = logged.history_size // ACTION_SIZE  # the last actions in its input (agent/history.py)

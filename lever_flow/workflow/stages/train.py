@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import tempfile
 from pathlib import Path
 
 import mlflow
@@ -17,7 +16,7 @@ from tensordict import TensorDictBase
 
 from envs import env_class
 from envs.task import ACTION_SIZE, PAPER_TEST_EPISODES
-from lever_flow import tracking
+from lever_flow import stopping, tracking
 from lever_flow.agent.agent import Agent, TrainingDiverged, make_agent
 from lever_flow.agent.checkpoint import (
     CheckpointError,
@@ -41,7 +40,7 @@ def run_train_stage(params: TrainParams, upstream: list[Upstream]) -> dict[str, 
     then the held-out evaluation and the paper's five test episodes (plots, table, Rerun recordings)."""
     make_env = functools.partial(env_class(params.backend), params.task)
     seeds = held_out_seeds(params.agent.seed, params.eval_episodes)
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         demonstrations = upstream_demonstrations(upstream, workdir)
         agent = starting_agent(params, upstream, make_env, demonstrations, workdir, seeds)
         path = Path(workdir) / "agent.pt"
@@ -223,7 +222,7 @@ def log_policy(agent: Agent) -> mlflow.models.model.ModelInfo:
     """The policy artefact as an MLflow model (torch.export, dynamic batch: the example has two rows), with
     the policy file that deploy and explain load from it (``torch.export.load`` may unpickle what the
     archive holds; the policy file is tensors and plain values, read as checkpoints are)."""
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         policy_file = Path(workdir) / artefacts.POLICY_FILE
         save_policy(agent, policy_file)
         policy = agent.state_policy()
