@@ -132,8 +132,8 @@ def _remove_left_behind() -> None:
 
 
 def work_folder() -> tempfile.TemporaryDirectory:
-    """A temporary folder for a stage's downloads and files, inside the command's scratch folder. A stop that
-    lands mid-download leaves MLflow's download threads writing into it, so its removal can fail: the scratch
+    """A temporary folder for a command's downloads and files, inside its scratch folder. A stop that lands
+    mid-download leaves MLflow's download threads writing into it, so its removal can fail: the scratch
     folder's removal at exit takes what is left, and that failure must not take the stop's place."""
     return tempfile.TemporaryDirectory(ignore_cleanup_errors=True)
 

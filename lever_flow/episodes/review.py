@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import tempfile
 from pathlib import Path
 
 import mlflow
@@ -19,6 +18,7 @@ import pandas as pd
 from mlflow.data.pandas_dataset import PandasDataset
 
 from envs.task import ACTION_NAMES, STATE_NAMES
+from lever_flow import stopping
 from lever_flow.episodes.files import (
     EPISODES_INDEX,
     RECORDINGS_DIR,
@@ -75,7 +75,7 @@ def log_episodes(records: list[EpisodeRecord], artifact_dir: str) -> dict[str, f
     if run is None:
         raise RuntimeError("log_episodes logs into the active MLflow run, and there is none")
     run_id = run.info.run_id
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         out = Path(workdir)
         (out / RECORDINGS_DIR).mkdir()
         for i, record in enumerate(records):
@@ -114,7 +114,7 @@ def load_episodes(run_id: str, artifact_dir: str) -> list[EpisodeRecord]:
         (a.path for a in client.list_artifacts(run_id, artifact_dir) if a.path.endswith(".npz")),
         key=lambda p: int(Path(p).stem.split("_")[-1]),
     )
-    with tempfile.TemporaryDirectory() as workdir:
+    with stopping.work_folder() as workdir:
         return [
             EpisodeRecord.load(
                 mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=n, dst_path=workdir)

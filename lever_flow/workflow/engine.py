@@ -415,7 +415,6 @@ def workflow_of_run(run_id: str, overrides: tuple[str, ...] = (), tracking_uri: 
 
 def _logged_workflow(run_id: str, overrides: tuple[str, ...] = ()) -> LoadedWorkflow:
     """The ``workflow.yaml`` of workflow run ``run_id`` in the current store, loaded with ``overrides``."""
-
     from lever_flow.workflow.loader import load_workflow
 
     shown = f"<workflow run {run_id}>/{artefacts.WORKFLOW}"  # what messages should name
